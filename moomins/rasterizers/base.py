@@ -1,0 +1,177 @@
+"""The rasterizer contract every backend ("torch", "cpu", "gsplat", plug-ins) implements.
+
+A backend is a plain function (gsplat's style, no classes to learn)::
+
+    out = rasterize(means, quats, scales, opacities, features, K, width, height,
+                    background=None, near=0.01, far=1e10)
+
+Inputs (all on one device; float32 or float64):
+    means (M,3)      surfel centres in the CAMERA frame (OpenCV: x right, y down, z forward).
+    quats (M,4)      rotations, wxyz, need not be normalised. The first two columns of R(q)
+                     are the tangent axes t_u, t_v; the third is the (unoriented) normal.
+    scales (M,2)     linear extents s_u, s_v along t_u, t_v (not log-scales).
+    opacities (M,)   in [0, 1].
+    features (M,D)   any per-surfel channels, D >= 1 (colour, albedo, roughness, ids...).
+    K (3,3)          OpenCV/BOP intrinsics: the centre of pixel (u, v) is at exactly (u, v).
+    width, height    image size in pixels.
+    background       (D,) or None (zeros): composited behind the surfels as T_final * background.
+    near, far        scene-unit clipping distances; also the NDC mapping of the distortion.
+
+Definitions (2DGS, Huang et al. 2024; ``REFERENCES.md``):
+    Ray transform. M_i = K [s_u t_u, s_v t_v, p] maps splat coordinates (u, v, 1) to homogeneous
+    pixels; its rows are T_u, T_v, T_w. For the pixel centre (x, y) the homogeneous planes are
+    h_u = x T_w - T_u and h_v = y T_w - T_v, their intersection q = h_u x h_v and
+    (u, v) = (q_x / q_z, q_y / q_z).
+    Footprint. rho_3d = u^2 + v^2 and rho_2d = 2 |(x, y) - c|^2 (c the projected centre, the
+    low-pass filter of 2DGS); rho = min(rho_3d, rho_2d), G = exp(-rho / 2), alpha = min(0.99, o G).
+    A pair whose ray is (nearly) parallel to the splat plane, q_x^2 + q_y^2 >= 1e4 q_z^2, has
+    rho_3d = +inf (its 3D Gaussian value is below exp(-5000) anyway) so it cannot make NaNs.
+    Intersection depth. z = u T_w.x + v T_w.y + T_w.z where rho_3d <= rho_2d, else the centre
+    depth T_w.z (as 2DGS does when the low-pass filter wins).
+    A pair contributes iff alpha >= 1/255 and z >= near. A surfel takes part at all iff its centre
+    depth lies in (near, far), o > 1/255 and its footprint box (every pixel centre where alpha can
+    reach 1/255, see ``projection.footprint_boxes``) meets the image: that is ``visible``, 3DGS's
+    "radius > 0" (an occluded surfel is visible; its gradient is simply zero).
+    Order. Surfels are composited front to back in ascending CENTRE depth (ties: lower index
+    first), the same order for every pixel, as every tile rasterizer sorts.
+    Stop. Running transmittance T starts at 1; a contributing pair with T (1 - alpha) < 1e-4 ends
+    the pixel: neither it nor anything behind it is added (the 3DGS/2DGS rule). Otherwise its
+    weight is w = alpha T and T <- T (1 - alpha).
+    Normal. n_i = t_u x t_v, flipped so that n_i . p_i <= 0 (facing the camera).
+
+Outputs (:class:`RasterOutput`):
+    features (H,W,D)  sum_k w_k f_k + T_final * background.
+    alpha (H,W,1)     sum_k w_k (= 1 - T_final), the accumulated opacity.
+    normal (H,W,3)    sum_k w_k n_k, NOT normalised (as 2DGS renders it; divide by alpha for a
+                      unit normal).
+    depth (H,W,1)     expected intersection depth, ALPHA-NORMALISED: sum_k w_k z_k / alpha where
+                      alpha > 0, else 0.
+    median_depth (H,W,1)  z of the last contributing pair whose incoming T is > 0.5 (2DGS's
+                      median); 0 where nothing contributes. Its gradient flows to that pair only.
+    distortion (H,W,1) sum_k sum_{l<k} w_k w_l (m_k - m_l)^2 with the NDC depth
+                      m = far / (far - near) (1 - near / z) of each pair's intersection depth
+                      (2DGS's one-pass form; half of the symmetric double sum).
+    means2d (M,2)     the projected centres in NDC, x_ndc = (2 c_x + 1) / W - 1 (y likewise with H).
+                      Its ``.grad`` after backward is the densification signal of 3DGS/2DGS: the
+                      gradient of the loss w.r.t. the projected centre, moved by translating the
+                      surfel parallel to the image plane, in NDC units (pixel gradient x W/2,
+                      x H/2), so that tau = 0.0002 means what it means there.
+    visible (M,)      bool, the surfel took part (radius > 0 in 3DGS terms).
+    meta (dict)       backend extras: at least ``centers`` (M,2) pixels, ``depths`` (M,) centre
+                      depths, ``n_pairs`` (int) pixel-surfel pairs evaluated, ``backend`` (str).
+
+Every output is differentiable w.r.t. means, quats, scales, opacities, features and background.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Optional, Protocol
+
+import torch
+from torch import Tensor
+
+from moomins.errors import ConfigError
+
+ALPHA_MIN = 1.0 / 255.0
+ALPHA_MAX = 0.99
+T_STOP = 1e-4
+LOWPASS_INV_SQUARE = 2.0  # rho_2d = 2 |d|^2, 2DGS's FilterInvSquare
+PARALLEL_RATIO = 1e4  # q_x^2 + q_y^2 >= PARALLEL_RATIO q_z^2: the ray grazes the splat plane
+MEDIAN_T = 0.5
+
+
+@dataclass
+class RasterOutput:
+    """Per-pixel and per-surfel results of one rasterisation (see the module docstring)."""
+
+    features: Tensor
+    alpha: Tensor
+    normal: Tensor
+    depth: Tensor
+    median_depth: Tensor
+    distortion: Tensor
+    means2d: Tensor
+    visible: Tensor
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+class Rasterizer(Protocol):
+    """The call signature of a backend."""
+
+    def __call__(
+        self,
+        means: Tensor,
+        quats: Tensor,
+        scales: Tensor,
+        opacities: Tensor,
+        features: Tensor,
+        K: Tensor,
+        width: int,
+        height: int,
+        background: Optional[Tensor] = None,
+        near: float = 0.01,
+        far: float = 1e10,
+    ) -> RasterOutput: ...
+
+
+def check_inputs(
+    means: Tensor,
+    quats: Tensor,
+    scales: Tensor,
+    opacities: Tensor,
+    features: Tensor,
+    K: Tensor,
+    width: int,
+    height: int,
+    background: Optional[Tensor],
+    near: float,
+    far: float,
+) -> None:
+    """Raise :class:`ConfigError` naming the argument whose shape or value breaks the contract."""
+    m = means.shape[0] if means.dim() == 2 else -1
+    expected = {
+        "means": (means, (m, 3)),
+        "quats": (quats, (m, 4)),
+        "scales": (scales, (m, 2)),
+        "opacities": (opacities, (m,)),
+        "K": (K, (3, 3)),
+    }
+    for name, (tensor, shape) in expected.items():
+        if tuple(tensor.shape) != shape:
+            raise ConfigError(f"rasterizer: {name} must have shape {shape}, got {tuple(tensor.shape)}")
+    if features.dim() != 2 or features.shape[0] != m or features.shape[1] < 1:
+        raise ConfigError(f"rasterizer: features must have shape ({m}, D>=1), got {tuple(features.shape)}")
+    if background is not None and tuple(background.shape) != (features.shape[1],):
+        raise ConfigError(
+            f"rasterizer: background must have shape ({features.shape[1]},), got {tuple(background.shape)}"
+        )
+    devices = {t.device for t in (means, quats, scales, opacities, features, K)}
+    if len(devices) != 1:
+        raise ConfigError(f"rasterizer: all inputs must be on one device, got {sorted(map(str, devices))}")
+    if int(width) <= 0 or int(height) <= 0:
+        raise ConfigError(f"rasterizer: image size must be positive, got {width}x{height}")
+    if not (0.0 < near < far):
+        raise ConfigError(f"rasterizer: need 0 < near < far, got near={near}, far={far}")
+
+
+def ndc_from_pixels(centers: Tensor, width: int, height: int) -> Tensor:
+    """Pixel coordinates (OpenCV centres) → NDC, the inverse of 3DGS's ``ndc2Pix``."""
+    size = centers.new_tensor([float(width), float(height)])
+    return (2.0 * centers + 1.0) / size - 1.0
+
+
+def get_rasterizer(name: str) -> Rasterizer:
+    """The backend registered as ``name`` ("torch", "cpu", "gsplat" or "auto").
+
+    "auto" picks the fastest backend that can run here: gsplat where CUDA and gsplat are present,
+    else the compiled cpu backend where it builds, else torch. Unknown names raise
+    :class:`~moomins.errors.UnknownNameError` listing the known ones.
+    """
+    from moomins.registry import RASTERIZERS
+
+    if name == "auto":
+        from moomins.rasterizers.auto import choose_backend
+
+        name = choose_backend()
+    return RASTERIZERS.get(name)

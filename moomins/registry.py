@@ -1,14 +1,15 @@
 """Named registries of interchangeable parts, as threestudio and nerfstudio do it.
 
 Configs name parts by string (``rasterizer=cpu``, ``segmenter=classical``); code looks them up
-here. Four registries exist: rasterizers, segmenters, initialisers and scene readers.
+here. Five registries exist: rasterizers, segmenters, (scene) initialisers, surfel initialisers
+and scene readers.
 
 * Built-in parts register themselves with ``@RASTERIZERS.register("torch")`` in their module;
   each registry knows which built-in modules to import the first time it is asked, so importing
   ``moomins`` stays cheap and nothing imports a heavy backend it does not use.
 * Other installed packages add parts without editing moomins through entry points, one group per
   registry (``moomins.rasterizers``, ``moomins.segmenters``, ``moomins.initialisers``,
-  ``moomins.scene_readers``). An entry point may name a module (importing it registers its parts)
+  ``moomins.surfel_initialisers``, ``moomins.scene_readers``). An entry point may name a module (importing it registers its parts)
   or an object, which is then registered under the entry point's name.
 * Looking up a name nobody registered raises :class:`~moomins.errors.UnknownNameError` listing
   every known name.
@@ -138,8 +139,11 @@ RASTERIZERS = Registry(
     ("moomins.rasterizers.torch_backend", "moomins.rasterizers.cpu", "moomins.rasterizers.gsplat_backend"),
 )
 SEGMENTERS = Registry("segmenter", "moomins.segmenters", ("moomins.init.segmentation",))
-INITIALISERS = Registry(
-    "initialiser", "moomins.initialisers", ("moomins.models.initialisers", "moomins.init")
+# Scene initialisers give the starting poses and geometry (gt_noise, sfm, sfm_plain); surfel
+# initialisers turn a geometry (a sphere, a coloured point cloud) into canonical surfels.
+INITIALISERS = Registry("initialiser", "moomins.initialisers", ("moomins.init.gt_noise", "moomins.init.sfm"))
+SURFEL_INITIALISERS = Registry(
+    "surfel initialiser", "moomins.surfel_initialisers", ("moomins.models.initialisers",)
 )
 SCENE_READERS = Registry("scene reader", "moomins.scene_readers", ("moomins.datamodules.readers",))
 
@@ -147,5 +151,6 @@ REGISTRIES: dict[str, Registry] = {
     "rasterizer": RASTERIZERS,
     "segmenter": SEGMENTERS,
     "initialiser": INITIALISERS,
+    "surfel_initialiser": SURFEL_INITIALISERS,
     "scene_reader": SCENE_READERS,
 }

@@ -1,0 +1,118 @@
+"""The training data of one scene: every item is one step's instance dropout and masked target.
+
+MooMIns trains on the same single image every step; what changes from step to step is the kept
+set Q (instance dropout, r_j = 60 %), the masks aggregated over Q and the random background
+colour (Sec. 4.4). Items are seeded by (seed, step), so a run is reproducible and an item does
+not depend on the order in which items are drawn.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import lightning as L
+import numpy as np
+import torch
+from torch import Tensor
+from torch.utils.data import DataLoader, Dataset
+
+from moomins.errors import ConfigError
+from moomins.masking import aggregate_masks, masked_reference
+from moomins.scene import MultiInstanceScene
+
+
+def sample_kept_instances(active: Tensor, rate: float, generator: torch.Generator) -> Tensor:
+    """(J,) bool kept set Q: each active instance survives with probability 1 - r_j.
+
+    Removed instances are never kept; at least one active instance always is (an empty render
+    would carry no signal).
+    """
+    if not bool(active.any()):
+        raise ConfigError("no active instance left to render")
+    draw = torch.rand(active.shape[0], generator=generator)
+    kept = active & (draw >= rate)
+    if not bool(kept.any()):
+        candidates = torch.nonzero(active, as_tuple=False).squeeze(1)
+        kept[candidates[torch.randint(candidates.numel(), (1,), generator=generator)]] = True
+    return kept
+
+
+def background_colour(mode: str, channels: int, generator: torch.Generator) -> Tensor:
+    """(C,) background for this step: a uniform random colour, or fixed black / white.
+
+    The random colour keeps dark surfels from hiding in the background (GaussianObject, and
+    the paper's "w/o rand bg" ablation uses a fixed one).
+    """
+    if mode == "random":
+        return torch.rand(channels, generator=generator)
+    if mode == "black":
+        return torch.zeros(channels)
+    if mode == "white":
+        return torch.ones(channels)
+    raise ConfigError(f"model.background must be random, black or white, got {mode!r}")
+
+
+class InstanceDropoutDataset(Dataset):
+    """Item k = the inputs of training step k (see the module docstring)."""
+
+    def __init__(
+        self,
+        scene: MultiInstanceScene,
+        steps: int,
+        instance_dropout: float = 0.6,
+        background: str = "random",
+        seed: int = 0,
+        active: Optional[Callable[[], Tensor]] = None,
+    ) -> None:
+        self.image = torch.from_numpy(np.ascontiguousarray(scene.image)).float()
+        self.visible = torch.from_numpy(np.ascontiguousarray(scene.visible_masks))
+        self.amodal = torch.from_numpy(np.ascontiguousarray(scene.amodal_masks))
+        self.steps = int(steps)
+        self.rate = float(instance_dropout)
+        self.background = background
+        self.seed = int(seed)
+        all_active = torch.ones(self.visible.shape[0], dtype=torch.bool)
+        self._active = active or (lambda: all_active)
+        if not 0.0 <= self.rate < 1.0:
+            raise ConfigError(f"model.instance_dropout must be in [0, 1), got {self.rate}")
+
+    def __len__(self) -> int:
+        return self.steps
+
+    def __getitem__(self, step: int) -> dict[str, Tensor]:
+        generator = torch.Generator().manual_seed(self.seed * 1_000_003 + int(step))
+        active = self._active().detach().cpu().bool()
+        kept = sample_kept_instances(active, self.rate, generator)
+        # D is every instance not in Q, removed ones included: their pixels show something
+        # the canonical object must not explain, so they mask the render like dropped ones.
+        masks = aggregate_masks(self.visible, self.amodal, kept)
+        bg = background_colour(self.background, self.image.shape[-1], generator)
+        target = masked_reference(self.image, masks["m_v_kept"], bg)
+        return {
+            "step": torch.tensor(int(step)),
+            "kept": kept,
+            "kept_index": torch.nonzero(kept, as_tuple=False).squeeze(1),
+            "background": bg,
+            "target": target,
+            **masks,
+        }
+
+
+class MultiInstanceDataModule(L.LightningDataModule):
+    """A LightningDataModule over ONE scene (batch size 1, no workers: items are cheap)."""
+
+    def __init__(
+        self,
+        scene: MultiInstanceScene,
+        steps: int,
+        instance_dropout: float = 0.6,
+        background: str = "random",
+        seed: int = 0,
+        active: Optional[Callable[[], Tensor]] = None,
+    ) -> None:
+        super().__init__()
+        self.scene = scene
+        self.dataset = InstanceDropoutDataset(scene, steps, instance_dropout, background, seed, active)
+
+    def train_dataloader(self) -> DataLoader:
+        return DataLoader(self.dataset, batch_size=None, shuffle=False, num_workers=0)

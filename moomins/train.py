@@ -1,0 +1,87 @@
+"""``python -m moomins.train``: compose the config, load the scene, optimise, write the run outputs.
+
+Typical calls (DESIGN.md, "Contracts")::
+
+    python -m moomins.train +experiment=demo
+    python -m moomins.train data=bop data.scene_dir=DIR data.image_id=0 data.obj_id=1 \
+        init=gt_noise init.rot_deg=5 init.trans=30 trainer.max_steps=3000 hydra.run.dir=OUT
+
+With ``trainer.max_steps=0`` the command loads and validates everything, prints a one-screen
+summary of the scene and exits 0. Problems a user can fix (a missing file, a bad option) end
+with one ``error:`` line naming the file or option and exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from moomins.errors import ConfigError, MoominsError
+
+log = logging.getLogger("moomins")
+
+
+def validate_config(cfg: DictConfig) -> None:
+    """Check the values that would otherwise fail deep inside a run."""
+    from moomins.registry import RASTERIZERS, SCENE_READERS
+
+    steps = cfg.trainer.max_steps
+    if not isinstance(steps, int) or steps < 0:
+        raise ConfigError(f"trainer.max_steps must be an integer >= 0, got {steps!r}")
+    downscale = cfg.data.get("downscale", 1)
+    if not isinstance(downscale, int) or downscale < 1:
+        raise ConfigError(f"data.downscale must be an integer >= 1, got {downscale!r}")
+    reader = cfg.data.get("reader")
+    if reader not in SCENE_READERS:
+        raise ConfigError(
+            f"data.reader={reader!r} is not a scene reader; known: {', '.join(SCENE_READERS.names())}"
+        )
+    name = cfg.rasterizer.name
+    if name != "auto" and name not in RASTERIZERS:
+        raise ConfigError(
+            f"rasterizer={name!r} is not a rasterizer; known: auto, {', '.join(RASTERIZERS.names())}"
+        )
+    missing = OmegaConf.missing_keys(cfg.data)
+    if missing:
+        keys = ", ".join(f"data.{k}" for k in sorted(missing))
+        raise ConfigError(f"the {reader} reader needs {keys} (e.g. {sorted(missing)[0]}=...)")
+
+
+def run(cfg: DictConfig) -> int:
+    """Everything after composition; returns the exit code."""
+    from moomins.datamodules.readers import load_scene
+
+    validate_config(cfg)
+    scene = load_scene(cfg.data)
+    print(scene.summary())
+    if cfg.trainer.max_steps == 0:
+        print("trainer.max_steps=0: scene and config are valid; nothing to optimise.")
+        return 0
+    from moomins.pipeline import train_scene
+
+    out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    train_scene(cfg, scene, out_dir)
+    return 0
+
+
+@hydra.main(config_path="../conf", config_name="train", version_base="1.3")
+def _hydra_main(cfg: DictConfig) -> None:
+    try:
+        code = run(cfg)
+    except MoominsError as error:
+        print(f"error: {error}", file=sys.stderr)
+        sys.exit(error.exit_code)
+    sys.exit(code)
+
+
+def main() -> None:
+    """Console-script entry point (``moomins-train``)."""
+    _hydra_main()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,183 @@
+"""Pose errors MRE / MTE exactly as the evo tool computes them (paper Section 5.1).
+
+The paper evaluates poses with evo (Grupp 2017): APE after an Umeyama Sim(3) alignment. What
+evo sees as a "trajectory" here is the set of instances, each one as the pose of the single
+camera in that instance's object frame, T_o_c = inv(T_c_o). Concretely, for estimate and
+ground truth alike (evo's ``PosePath3D.align(correct_scale=True)`` then ``APE``):
+
+1. P_j = inv(T_c_o,j): rotation R_jᵀ, position p_j = −R_jᵀ t_j (the camera centre in the object frame);
+2. (s, R, t) = Umeyama similarity with p_gt ≈ s R p_est + t over all instances
+   (``evo.core.geometry.umeyama_alignment(est, ref, with_scale=True)``);
+3. evo scales the estimate's positions by s and left-multiplies every pose by (R, t):
+   rotation R R_est,jᵀ, position s R p_est,j + t;
+4. translation error te_j = ‖p_gt,j − (s R p_est,j + t)‖ in ground-truth units
+   (``PoseRelation.translation_part``); MTE = mean_j te_j;
+5. rotation error re_j = angle of E_j = P_est,j⁻¹ · P_gt,j in degrees
+   (``PoseRelation.rotation_angle_deg``: |log(E_j)|); MRE = mean_j re_j.
+
+Why the inverse matters: a reconstruction's object frame is only defined up to a similarity
+(SfM gauge: the object's origin, orientation and scale are arbitrary, and the scene's scale
+with them). Let x_gt = σ Q y + c map the estimate's object coordinates y into the GT's, and
+λ = 1/σ the estimate's scene scale. In camera-from-object form the gauge is RIGHT-multiplied:
+R_est,j = R_gt,j Q and t_est,j = λ (t_gt,j + R_gt,j c), so the translations differ from the
+ground truth by a vector that turns with each instance's own rotation; no single transform
+of the t_j removes it, and Umeyama on them would report the gauge as translation error. In
+camera-in-object form every pose is LEFT-multiplied by one and the same transform,
+R_est,jᵀ = Qᵀ R_gt,jᵀ and p_est,j = (Qᵀ (p_gt,j − c)) / σ, which is precisely what the
+trajectory alignment estimates and undoes (s = σ, R = Q, t = c), leaving E_j = I up to the
+instance's own error.
+
+Symmetric objects: evo has no notion of object symmetry; with the default ``symmetries=None``
+the numbers are evo's, which is what the paper reports (Table 2; the paper attributes XYZ5's
+higher MRE to its rotational symmetry). With ``symmetries`` the ground truth of each instance
+may be replaced by any symmetric equivalent; see :func:`pose_errors`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+import torch
+
+from moomins.geometry import rotation_angle_deg, umeyama
+
+Alignment = Literal["sim3", "se3", "none"]
+
+
+@dataclass(frozen=True)
+class PoseErrors:
+    """Per-instance errors and their means after alignment. J = number of instances.
+
+    rot_deg (J,): rotation errors in degrees, in [0, 180].
+    trans (J,): translation errors (camera-centre distances in the object frame), GT units.
+    mre_deg, mte: the means of both (the paper's MRE and MTE).
+    alignment: (s, R (3,3), t (3,)) with x_gt ≈ s R x_est + t mapping the estimate's object
+        frame into the ground truth's; it is also the starting point to bring the
+        reconstructed mesh into the GT object frame for the Chamfer distance.
+    symmetry_index (J,) int or None: per instance, which of the given symmetries was applied
+        to the GT pose (−1: the identity); None when no symmetries were given.
+    """
+
+    rot_deg: np.ndarray
+    trans: np.ndarray
+    mre_deg: float
+    mte: float
+    alignment: tuple[float, np.ndarray, np.ndarray]
+    symmetry_index: np.ndarray | None = None
+
+
+def _as_f64(x: np.ndarray | torch.Tensor) -> np.ndarray:
+    if isinstance(x, torch.Tensor):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+def camera_in_object(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """inv(T_c_o): rotations (J,3,3) Rᵀ and camera centres (J,3) −Rᵀ t in the object frame."""
+    Rt = np.swapaxes(R, -1, -2)
+    return Rt, -np.einsum("jab,jb->ja", Rt, t)
+
+
+def _align(p_est: np.ndarray, p_gt: np.ndarray, align: Alignment) -> tuple[float, np.ndarray, np.ndarray]:
+    if align == "sim3":
+        return umeyama(p_est, p_gt, with_scale=True)
+    if align == "se3":
+        return umeyama(p_est, p_gt, with_scale=False)
+    if align == "none":
+        return 1.0, np.eye(3), np.zeros(3)
+    raise ValueError(f"align must be 'sim3', 'se3' or 'none', got {align!r}")
+
+
+def _errors(
+    R_est: np.ndarray, p_est: np.ndarray, R_gt: np.ndarray, p_gt: np.ndarray, sim3: tuple
+) -> tuple[np.ndarray, np.ndarray]:
+    """Errors of camera-in-object poses (rotations (...,3,3), positions (...,3)) after sim3."""
+    s, R, t = sim3
+    R_al = R @ R_est  # evo: left-multiply by (R, t) after scaling the positions by s
+    p_al = s * p_est @ R.T + t
+    trans = np.linalg.norm(p_gt - p_al, axis=-1)
+    rot = rotation_angle_deg(np.swapaxes(R_al, -1, -2) @ R_gt)  # E = est⁻¹ · ref
+    return rot, trans
+
+
+def _check_symmetries(symmetries: Sequence[np.ndarray]) -> np.ndarray:
+    S = np.asarray([_as_f64(s) for s in symmetries], dtype=np.float64).reshape(-1, 4, 4)
+    Rs = S[:, :3, :3]
+    ortho = np.abs(np.swapaxes(Rs, -1, -2) @ Rs - np.eye(3)).max(initial=0.0) < 1e-6
+    if not ortho or not np.all(np.linalg.det(Rs) > 0) or not np.allclose(S[:, 3], [0, 0, 0, 1]):
+        raise ValueError("symmetries must be rigid 4x4 object-frame transforms (rotation + translation)")
+    return S
+
+
+def pose_errors(
+    est_R: np.ndarray | torch.Tensor,
+    est_t: np.ndarray | torch.Tensor,
+    gt_R: np.ndarray | torch.Tensor,
+    gt_t: np.ndarray | torch.Tensor,
+    align: Alignment = "sim3",
+    symmetries: Sequence[np.ndarray] | None = None,
+    max_symmetry_iters: int = 20,
+) -> PoseErrors:
+    """MRE (degrees) and MTE (GT units) of corresponding instances, as evo's APE computes them.
+
+    est_R (J,3,3), est_t (J,3): estimated T_c_o (any units, e.g. SfM); gt_R, gt_t: the ground
+    truth T_c_o of the same instances in the same order (GT units, e.g. mm). numpy or torch.
+    align: "sim3" (the paper; evo ``align(correct_scale=True)``), "se3" (``align()``, for
+    metric estimates) or "none" (no alignment). "sim3"/"se3" need ≥ 3 instances whose camera
+    centres are not collinear (DegenerateAlignmentError otherwise). See the module docstring
+    for the exact computation and why the poses are inverted.
+
+    symmetries: optional 4×4 object-frame transforms S_k of the GT model (x ↦ S_k x leaves
+    it unchanged, BOP's ``symmetries_discrete``; sample continuous ones). The identity is
+    always a candidate. Each instance's GT pose may then be replaced by T_c_o,gt · S_k: the
+    alignment and the choice of k per instance alternate (align on the chosen GT positions,
+    then pick per instance the k of smallest rotation error, ties by translation error) until
+    the choice repeats, at most ``max_symmetry_iters`` times. The rotation error decides
+    because it always sees a symmetry while the camera centre does not move under a
+    rotation about an axis through it. evo has no such option; the default (None) is what
+    the paper reports.
+    """
+    est_R, est_t, gt_R, gt_t = map(_as_f64, (est_R, est_t, gt_R, gt_t))
+    J = est_R.shape[0]
+    if est_R.shape != (J, 3, 3) or gt_R.shape != (J, 3, 3) or est_t.shape != (J, 3) or gt_t.shape != (J, 3):
+        raise ValueError(
+            "pose_errors needs est_R, gt_R (J,3,3) and est_t, gt_t (J,3) of the same J, got "
+            f"{est_R.shape}, {est_t.shape}, {gt_R.shape}, {gt_t.shape}"
+        )
+    R_est, p_est = camera_in_object(est_R, est_t)
+    R_gt, p_gt = camera_in_object(gt_R, gt_t)
+
+    if symmetries is None:
+        sim3 = _align(p_est, p_gt, align)
+        rot, trans = _errors(R_est, p_est, R_gt, p_gt, sim3)
+        return PoseErrors(rot, trans, float(rot.mean()), float(trans.mean()), _as_tuple(sim3))
+
+    S = _check_symmetries(symmetries)
+    S = np.concatenate([np.eye(4)[None], S])  # candidate 0: the identity
+    # Symmetric GT T_c_o · S_k inverts to S_k⁻¹ · P_gt: rotation R_kᵀ R_gt, position R_kᵀ (p_gt − t_k).
+    Rk_T = np.swapaxes(S[:, :3, :3], -1, -2)  # (K,3,3)
+    cand_R = np.einsum("kab,jbc->kjac", Rk_T, R_gt)  # (K,J,3,3)
+    cand_p = np.einsum("kab,kjb->kja", Rk_T, p_gt[None] - S[:, None, :3, 3])  # (K,J,3)
+    choice = np.zeros(J, dtype=np.int64)
+    seen: list[np.ndarray] = []
+    idx = np.arange(J)
+    for _ in range(max_symmetry_iters):
+        sim3 = _align(p_est, cand_p[choice, idx], align)
+        rot, trans = _errors(R_est[None], p_est[None], cand_R, cand_p, sim3)  # (K,J)
+        # Lexicographic: rotation error (to 1e-9°, so that float noise cannot decide), then translation.
+        new = np.array([np.lexsort((trans[:, j], np.round(rot[:, j], 9)))[0] for j in range(J)])
+        seen.append(choice)
+        choice = new
+        if any(np.array_equal(choice, c) for c in seen):
+            break
+    sim3 = _align(p_est, cand_p[choice, idx], align)
+    rot, trans = _errors(R_est, p_est, cand_R[choice, idx], cand_p[choice, idx], sim3)
+    return PoseErrors(rot, trans, float(rot.mean()), float(trans.mean()), _as_tuple(sim3), choice - 1)
+
+
+def _as_tuple(sim3: tuple) -> tuple[float, np.ndarray, np.ndarray]:
+    s, R, t = sim3
+    return float(s), np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)

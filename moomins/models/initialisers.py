@@ -16,6 +16,7 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
+from moomins.geometry import matrix_to_quaternion
 from moomins.models.surfels import CanonicalSurfels
 from moomins.registry import SURFEL_INITIALISERS
 
@@ -39,38 +40,7 @@ def frames_with_normal(normals: Tensor) -> Tensor:
     t_u = t_u / t_u.norm(dim=-1, keepdim=True)
     t_v = torch.linalg.cross(n, t_u, dim=-1)
     rot = torch.stack([t_u, t_v, n], dim=-1)
-    return _matrix_to_quaternion(rot)
-
-
-def _matrix_to_quaternion(rot: Tensor) -> Tensor:
-    """(N,3,3) proper rotations → (N,4) wxyz with w >= 0 (Shepperd's branch choice)."""
-    m = rot.double()
-    trace = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
-    candidates = torch.stack(
-        [trace, m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2], m[:, 1, 1] - m[:, 0, 0] - m[:, 2, 2],
-         m[:, 2, 2] - m[:, 0, 0] - m[:, 1, 1]], dim=-1)
-    best = candidates.argmax(dim=-1)
-    q = torch.empty(m.shape[0], 4, dtype=torch.float64)
-    for k in range(4):
-        sel = best == k
-        if not bool(sel.any()):
-            continue
-        s = torch.sqrt(1.0 + candidates[sel, k]) * 2.0  # s = 4 * |q_k|
-        r = m[sel]
-        if k == 0:
-            q[sel] = torch.stack([0.25 * s, (r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s,
-                                  (r[:, 1, 0] - r[:, 0, 1]) / s], -1)
-        elif k == 1:
-            q[sel] = torch.stack([(r[:, 2, 1] - r[:, 1, 2]) / s, 0.25 * s, (r[:, 0, 1] + r[:, 1, 0]) / s,
-                                  (r[:, 0, 2] + r[:, 2, 0]) / s], -1)
-        elif k == 2:
-            q[sel] = torch.stack([(r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 0, 1] + r[:, 1, 0]) / s, 0.25 * s,
-                                  (r[:, 1, 2] + r[:, 2, 1]) / s], -1)
-        else:
-            q[sel] = torch.stack([(r[:, 1, 0] - r[:, 0, 1]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s,
-                                  (r[:, 1, 2] + r[:, 2, 1]) / s, 0.25 * s], -1)
-    q = torch.where(q[:, :1] < 0, -q, q)
-    return q.to(rot.dtype)
+    return matrix_to_quaternion(rot)
 
 
 def _inverse_sigmoid(p: float) -> float:

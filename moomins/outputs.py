@@ -1,0 +1,135 @@
+"""The files of a finished run (DESIGN.md, "Outputs of a run" and "Contracts").
+
+``poses.json``  per instance {"mask_id", "cam_R_m2c" (9, row-major), "cam_t_m2c" (3), "removed"}
+                in the run's units (BOP's T_c_o: object → camera).
+``canonical.ply`` the canonical surfels in the 3DGS/2DGS PLY layout, so splat viewers open it:
+                x y z, nx ny nz (surfel normal), f_dc_0..2 (albedo as the SH DC term, i.e.
+                (albedo − 0.5)/C0; grey albedo is replicated), opacity (logit), scale_0..1 (log),
+                rot_0..3 (wxyz), plus roughness (in [0,1]).
+``metrics.json`` {"units", "init", "final", "instances", "steps", "seconds", ...}; a value not
+                computed is null, never absent. Written LAST with "status": "finished".
+``renders/``    render.png (all active instances, full shading), overlay.png (render over the
+                photo), error.png (per-pixel |render − photo| inside the visible masks),
+                target.png (the photo inside the masks).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, Optional
+
+import cv2
+import numpy as np
+import torch
+from plyfile import PlyData, PlyElement
+
+from moomins.geometry import quaternion_to_matrix
+from moomins.scene import MultiInstanceScene
+
+SH_C0 = 0.28209479177387814
+
+
+def _write_json(path: Path, payload: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=_jsonable))
+    os.replace(tmp, path)
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value)}")
+
+
+def _finite_or_none(value: Any) -> Optional[float]:
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def write_poses(path: Path, R: np.ndarray, t: np.ndarray, mask_ids: np.ndarray, removed: np.ndarray) -> None:
+    instances = [
+        {"mask_id": int(mask_ids[j]), "cam_R_m2c": [float(v) for v in R[j].reshape(-1)],
+         "cam_t_m2c": [float(v) for v in t[j]], "removed": bool(removed[j])}
+        for j in range(len(R))
+    ]
+    _write_json(path, instances)
+
+
+def write_canonical_ply(path: Path, params: dict[str, torch.Tensor]) -> None:
+    """The surfels in the 3DGS/2DGS PLY layout (see the module docstring)."""
+    means = params["means"].detach().cpu().numpy()
+    quats = params["quats"].detach().cpu()
+    quats = (quats / quats.norm(dim=-1, keepdim=True)).numpy()
+    normals = quaternion_to_matrix(torch.from_numpy(quats))[:, :, 2].numpy()
+    albedo = params["albedo"].detach().cpu().numpy()
+    if albedo.shape[1] == 1:
+        albedo = np.repeat(albedo, 3, axis=1)
+    f_dc = (albedo - 0.5) / SH_C0
+    columns = {
+        "x": means[:, 0], "y": means[:, 1], "z": means[:, 2],
+        "nx": normals[:, 0], "ny": normals[:, 1], "nz": normals[:, 2],
+        "f_dc_0": f_dc[:, 0], "f_dc_1": f_dc[:, 1], "f_dc_2": f_dc[:, 2],
+        "opacity": params["opacity_logits"].detach().cpu().numpy(),
+        "scale_0": params["log_scales"][:, 0].detach().cpu().numpy(),
+        "scale_1": params["log_scales"][:, 1].detach().cpu().numpy(),
+        "rot_0": quats[:, 0], "rot_1": quats[:, 1], "rot_2": quats[:, 2], "rot_3": quats[:, 3],
+        "roughness": torch.sigmoid(params["roughness_logits"][:, 0]).detach().cpu().numpy(),
+    }
+    records = np.empty(len(means), dtype=[(name, "f4") for name in columns])
+    for name, values in columns.items():
+        records[name] = values
+    PlyData([PlyElement.describe(records, "vertex")]).write(str(path))
+
+
+def _to_uint8(image: np.ndarray) -> np.ndarray:
+    image = np.clip(image, 0.0, 1.0)
+    if image.shape[-1] == 3:
+        image = image[..., ::-1]  # OpenCV writes BGR
+    return (image * 255.0 + 0.5).astype(np.uint8)
+
+
+def write_renders(directory: Path, render: np.ndarray, alpha: np.ndarray, scene: MultiInstanceScene) -> None:
+    """render (H,W,C) premultiplied over black, alpha (H,W,1), and the scene's photo."""
+    directory.mkdir(parents=True, exist_ok=True)
+    photo = scene.image
+    visible = scene.visible_masks.any(0)[..., None] if scene.J else np.zeros(photo.shape[:2] + (1,), bool)
+    overlay = render + (1.0 - alpha) * photo * 0.5
+    error = np.abs(render - photo).mean(-1, keepdims=True) * visible
+    error_vis = cv2.applyColorMap(_to_uint8(np.repeat(np.clip(error * 4, 0, 1), 3, -1))[..., 0], cv2.COLORMAP_INFERNO)
+    cv2.imwrite(str(directory / "render.png"), _to_uint8(render))
+    cv2.imwrite(str(directory / "overlay.png"), _to_uint8(overlay))
+    cv2.imwrite(str(directory / "target.png"), _to_uint8(photo * visible))
+    cv2.imwrite(str(directory / "error.png"), error_vis)
+
+
+def instance_records(mask_ids: np.ndarray, gt_index: Optional[np.ndarray], removed: np.ndarray,
+                     final: Optional[dict[str, Any]], removal_errors: Optional[np.ndarray] = None) -> list[dict]:
+    records = []
+    for j in range(len(mask_ids)):
+        records.append({
+            "mask_id": int(mask_ids[j]),
+            "gt_index": None if gt_index is None or gt_index[j] < 0 else int(gt_index[j]),
+            "removed": bool(removed[j]),
+            "re_deg": None if not final else _finite_or_none(final["re_deg"][j]),
+            "te": None if not final else _finite_or_none(final["te"][j]),
+            "removal_error": None if removal_errors is None else _finite_or_none(removal_errors[j]),
+        })
+    return records
+
+
+def metrics_block(result: Optional[dict[str, Any]]) -> dict[str, Optional[float]]:
+    result = result or {}
+    return {key: _finite_or_none(result.get(key)) for key in ("mre_deg", "mte", "chamfer")} | {
+        key: _finite_or_none(result.get(key)) for key in ("chamfer_est_to_gt", "chamfer_gt_to_est")
+    }
+
+
+def write_metrics(path: Path, payload: dict[str, Any]) -> None:
+    _write_json(path, payload)

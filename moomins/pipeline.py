@@ -1,0 +1,183 @@
+"""Build everything a run needs from the config and a loaded scene, fit, write the outputs.
+
+``train_scene`` is what ``python -m moomins.train`` runs after loading the scene; tests call it
+directly. The run directory is finished only when ``metrics.json`` is written, last, with
+``"status": "finished"``; until then a ``RUNNING`` marker says the directory is incomplete.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.loggers import TensorBoardLogger
+from omegaconf import DictConfig, OmegaConf
+
+from moomins.datamodules.multi_instance import MultiInstanceDataModule
+from moomins.errors import ConfigError
+from moomins.init.base import Initialisation
+from moomins.models.compose import compose_instances
+from moomins.models.illumination import Illumination
+from moomins.models.poses import InstancePoses
+from moomins.models.surfels import CanonicalSurfels
+from moomins.models.system import LearningRates, MooMInsSystem, SystemConfig
+from moomins.registry import INITIALISERS, SURFEL_INITIALISERS
+from moomins.scene import MultiInstanceScene
+
+log = logging.getLogger("moomins")
+
+
+def resolve_backend_name(name: str) -> str:
+    """The concrete backend for ``rasterizer=auto`` (gsplat > cpu > torch), logged once."""
+    if name != "auto":
+        return name
+    from moomins.rasterizers.auto import choose_backend
+
+    return choose_backend()
+
+
+def schedule_scale(model_cfg: DictConfig, max_steps: int) -> float:
+    """Factor applied to every step count of the model config (2DGS's are for 30k steps)."""
+    scale = model_cfg.get("schedule_scale", "auto")
+    if scale in (None, "auto"):
+        return max_steps / float(model_cfg.get("reference_steps", 30000))
+    return float(scale)
+
+
+def build_surfels(init: Initialisation, model_cfg: DictConfig, channels: int, seed: int) -> CanonicalSurfels:
+    surfel_cfg = model_cfg.surfels
+    if init.geometry == "sphere":
+        center = torch.as_tensor(init.center if init.center is not None else np.zeros(3)).float()
+        return SURFEL_INITIALISERS.get("sphere")(
+            radius=float(init.radius), count=int(surfel_cfg.count), channels=channels,
+            albedo=float(surfel_cfg.albedo), opacity=float(surfel_cfg.opacity),
+            roughness=float(surfel_cfg.roughness), center=center,
+        )
+    if init.geometry == "points":
+        return SURFEL_INITIALISERS.get("points")(
+            points=init.points, colours=init.colours, channels=channels,
+            opacity=float(surfel_cfg.opacity), roughness=float(surfel_cfg.roughness), seed=seed,
+        )
+    raise ConfigError(f"unknown initial geometry {init.geometry!r} (expected sphere or points)")
+
+
+def system_config(model_cfg: DictConfig, max_steps: int, seed: int) -> SystemConfig:
+    scale = schedule_scale(model_cfg, max_steps)
+    return SystemConfig(
+        max_steps=max_steps,
+        gaussian_dropout=float(model_cfg.gaussian_dropout),
+        diffuse_warmup_steps=int(round(model_cfg.diffuse_warmup_steps * scale)),
+        lambda_ssim=float(model_cfg.loss.lambda_ssim),
+        loss_weights={k: float(v) for k, v in model_cfg.loss.weights.items()},
+        loss_start={k: int(round(v * scale)) for k, v in model_cfg.loss.start.items()},
+        normal_depth=str(model_cfg.normal_depth),
+        lr=LearningRates(**{k: float(v) for k, v in model_cfg.lr.items()}),
+        seed=seed,
+    )
+
+
+def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation) -> MooMInsSystem:
+    """Surfels, poses and illumination from the initialisation; probes in the box of G_multi."""
+    seed = int(cfg.seed)
+    surfels = build_surfels(init, cfg.model, scene.channels, seed)
+    poses = InstancePoses(torch.as_tensor(init.R).float(), torch.as_tensor(init.t).float())
+    illumination = Illumination(**OmegaConf.to_container(cfg.model.illumination, resolve=True))
+    with torch.no_grad():
+        R, t = poses.matrices()
+        placed = compose_instances(surfels.activated(), R, t, torch.arange(poses.J))
+        generator = torch.Generator().manual_seed(seed + 5)
+        illumination.reset_positions(placed.means.min(0).values, placed.means.max(0).values, generator)
+    return MooMInsSystem(
+        surfels=surfels,
+        poses=poses,
+        illumination=illumination,
+        K=torch.as_tensor(scene.K).float(),
+        width=scene.width,
+        height=scene.height,
+        rasterizer=resolve_backend_name(str(cfg.rasterizer.name)),
+        config=system_config(cfg.model, int(cfg.trainer.max_steps), seed),
+    )
+
+
+def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path) -> dict[str, Any]:
+    """Initialise, optimise for ``trainer.max_steps`` steps and write the run outputs to out_dir."""
+    from moomins.callbacks import build_callbacks
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    marker = out_dir / "RUNNING"
+    marker.write_text("this run has not finished; its outputs are incomplete\n")
+    started = time.time()
+    L.seed_everything(int(cfg.seed), workers=True, verbose=False)
+
+    init = INITIALISERS.get(str(cfg.init.name))(scene, cfg.init, int(cfg.seed))
+    system = build_system(cfg, scene, init)
+    log.info("rasterizer: %s", system.rasterizer_name)
+    datamodule = MultiInstanceDataModule(
+        scene, steps=int(cfg.trainer.max_steps), instance_dropout=float(cfg.model.instance_dropout),
+        background=str(cfg.model.background), seed=int(cfg.seed), active=lambda: system.poses.active,
+    )
+    callbacks = build_callbacks(cfg, scene, init, out_dir)
+    trainer = L.Trainer(
+        max_steps=int(cfg.trainer.max_steps),
+        accelerator=str(cfg.trainer.get("accelerator", "auto")),
+        devices=cfg.trainer.get("devices", 1),
+        log_every_n_steps=int(cfg.trainer.get("log_every_n_steps", 10)),
+        enable_progress_bar=bool(cfg.trainer.get("enable_progress_bar", True)),
+        enable_model_summary=False,
+        logger=TensorBoardLogger(str(out_dir), name="tensorboard", version=""),
+        default_root_dir=str(out_dir),
+        callbacks=callbacks,
+        num_sanity_val_steps=0,
+        limit_val_batches=0,
+    )
+    trainer.fit(system, datamodule=datamodule)
+    summary = finish_run(system, scene, init, callbacks, out_dir, seconds=time.time() - started, cfg=cfg)
+    marker.unlink(missing_ok=True)
+    return summary
+
+
+def _callback(callbacks: list[L.Callback], kind: type) -> Any:
+    return next((c for c in callbacks if isinstance(c, kind)), None)
+
+
+def finish_run(system: MooMInsSystem, scene: MultiInstanceScene, init: Initialisation,
+               callbacks: list[L.Callback], out_dir: Path, seconds: float, cfg: DictConfig) -> dict[str, Any]:
+    """Write poses.json, canonical.ply, renders/ and, last, metrics.json."""
+    from moomins.callbacks.evaluation import EvaluationCallback
+    from moomins.outputs import instance_records, metrics_block, write_canonical_ply, write_metrics, \
+        write_poses, write_renders
+
+    with torch.no_grad():
+        R, t = system.poses.matrices()
+        R, t = R.detach().cpu().double().numpy(), t.detach().cpu().double().numpy()
+        active = system.poses.active.detach().cpu().numpy()
+        rendered = system.render(system.poses.active.nonzero().squeeze(1), dropout=False)
+    write_poses(out_dir / "poses.json", R, t, scene.instance_ids, ~active)
+    write_canonical_ply(out_dir / "canonical.ply", dict(system.surfels.params))
+    write_renders(out_dir / "renders", rendered["c_pre"].detach().cpu().numpy(),
+                  rendered["raster"].alpha.detach().cpu().numpy(), scene)
+    evaluation = _callback(callbacks, EvaluationCallback)
+    results = evaluation.results if evaluation is not None else {"init": None, "final": None}
+    gt_index = evaluation.evaluator.gt_index if evaluation is not None else None
+    removal = getattr(system, "removal_errors", None)
+    payload = {
+        "units": "mm" if init.units == "mm" else "sfm",
+        "init": metrics_block(results["init"]),
+        "final": metrics_block(results["final"]),
+        "instances": instance_records(scene.instance_ids, gt_index, ~active, results["final"], removal),
+        "steps": int(system.global_step),
+        "seconds": float(seconds),
+        "rasterizer": system.rasterizer_name,
+        "surfels": int(system.surfels.n),
+        "instances_active": int(active.sum()),
+        "initialisation": init.report,
+        "status": "finished",
+    }
+    write_metrics(out_dir / "metrics.json", payload)
+    return payload

@@ -73,7 +73,7 @@ def dense_rasterize(
     acc_wm2 = torch.zeros(n_pix, dtype=f64)
     hit = torch.zeros(n_surfels, dtype=torch.bool)
 
-    order = sorted(range(n_surfels), key=lambda i: (float(means[i, 2]), i))
+    order = sorted(range(n_surfels), key=lambda i: (float(means[i, 2].detach()), i))
     for i in order:
         p = means[i]
         if not (near < float(p[2]) < far) or float(opacities[i]) <= 1.0 / 255.0:

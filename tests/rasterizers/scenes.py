@@ -1,0 +1,214 @@
+"""Tiny random scenes for rasterizer tests, one family per hard case of the 2DGS definitions.
+
+Every builder returns a :class:`Scene` (camera-frame surfels + camera), float64 unless asked,
+deterministic in ``seed``. Shared with the compiled backend's tests: import the family you need
+or iterate :data:`FAMILIES` (name -> builder).
+
+    overlapping   many surfels piled on a few image points (ordering, weights, distortion)
+    edge_on       surfels seen nearly edge-on: the low-pass term rho_2d wins (and exactly edge-on)
+    near_plane    surfels behind or straddling the near plane, and one behind the camera
+    off_screen    surfels whose footprint is partly (or wholly) outside the image
+    one_tile_stop many opaque surfels inside one 4x4 tile: the T < 1e-4 stop is reached
+    mixed         a bit of everything, with a background
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Callable, Optional
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class Scene:
+    means: Tensor
+    quats: Tensor
+    scales: Tensor
+    opacities: Tensor
+    features: Tensor
+    K: Tensor
+    width: int
+    height: int
+    background: Optional[Tensor] = None
+    near: float = 0.01
+    far: float = 1e10
+
+    def args(self) -> tuple:
+        """Positional arguments of ``rasterize(...)`` in contract order."""
+        return (self.means, self.quats, self.scales, self.opacities, self.features, self.K,
+                self.width, self.height)
+
+    def kwargs(self) -> dict:
+        return {"background": self.background, "near": self.near, "far": self.far}
+
+    def to(self, dtype: torch.dtype = torch.float64, device: str = "cpu") -> "Scene":
+        cast = lambda t: None if t is None else t.to(device=device, dtype=dtype)  # noqa: E731
+        return replace(self, means=cast(self.means), quats=cast(self.quats), scales=cast(self.scales),
+                       opacities=cast(self.opacities), features=cast(self.features), K=cast(self.K),
+                       background=cast(self.background))
+
+    @property
+    def n(self) -> int:
+        return int(self.means.shape[0])
+
+
+def intrinsics(width: int, height: int, focal: float) -> Tensor:
+    """OpenCV K with a centred principal point ((W-1)/2, (H-1)/2)."""
+    return torch.tensor([[focal, 0.0, (width - 1) / 2.0], [0.0, focal, (height - 1) / 2.0],
+                         [0.0, 0.0, 1.0]], dtype=torch.float64)
+
+
+def _unproject(px: Tensor, py: Tensor, z: Tensor, K: Tensor) -> Tensor:
+    x = (px - K[0, 2]) / K[0, 0] * z
+    y = (py - K[1, 2]) / K[1, 1] * z
+    return torch.stack([x, y, z], -1)
+
+
+def _random_quats(g: torch.Generator, n: int) -> Tensor:
+    q = torch.randn(n, 4, generator=g, dtype=torch.float64)
+    return q * (0.5 + torch.rand(n, 1, generator=g, dtype=torch.float64))  # not normalised
+
+
+def _quat_from_matrix(rot: Tensor) -> Tensor:
+    """(n,3,3) rotations -> (n,4) wxyz (Shepperd's method, enough for tests)."""
+    out = []
+    for r in rot:
+        tr = float(r[0, 0] + r[1, 1] + r[2, 2])
+        if tr > 0:
+            s = math.sqrt(tr + 1.0) * 2
+            q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
+        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+            s = math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
+            q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
+        elif r[1, 1] > r[2, 2]:
+            s = math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
+            q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
+        else:
+            s = math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
+            q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
+        out.append(torch.tensor([float(v) for v in q], dtype=torch.float64))
+    return torch.stack(out)
+
+
+def quats_with_normal(normals: Tensor, g: torch.Generator) -> Tensor:
+    """Quaternions whose third rotation column is ``normals`` (n,3), random spin about it."""
+    n = normals / normals.norm(dim=-1, keepdim=True)
+    helper = torch.randn(n.shape[0], 3, generator=g, dtype=torch.float64)
+    t_u = torch.linalg.cross(n, helper, dim=-1)
+    t_u = t_u / t_u.norm(dim=-1, keepdim=True)
+    t_v = torch.linalg.cross(n, t_u, dim=-1)
+    return _quat_from_matrix(torch.stack([t_u, t_v, n], -1))
+
+
+def _base(g: torch.Generator, n: int, width: int, height: int, focal: float, margin: float = 0.0,
+          z_range: tuple[float, float] = (2.0, 4.0), px_sigma: tuple[float, float] = (0.6, 2.5),
+          channels: int = 3) -> Scene:
+    K = intrinsics(width, height, focal)
+    px = -margin + torch.rand(n, generator=g, dtype=torch.float64) * (width - 1 + 2 * margin)
+    py = -margin + torch.rand(n, generator=g, dtype=torch.float64) * (height - 1 + 2 * margin)
+    z = z_range[0] + torch.rand(n, generator=g, dtype=torch.float64) * (z_range[1] - z_range[0])
+    sigma_px = px_sigma[0] + torch.rand(n, 2, generator=g, dtype=torch.float64) * (px_sigma[1] - px_sigma[0])
+    return Scene(
+        means=_unproject(px, py, z, K),
+        quats=_random_quats(g, n),
+        scales=sigma_px * z[:, None] / focal,
+        opacities=0.15 + 0.8 * torch.rand(n, generator=g, dtype=torch.float64),
+        features=torch.rand(n, channels, generator=g, dtype=torch.float64),
+        K=K, width=width, height=height,
+    )
+
+
+def overlapping(seed: int = 0, n: int = 24, width: int = 13, height: int = 11) -> Scene:
+    """Surfels piled onto three image points at different depths."""
+    g = torch.Generator().manual_seed(seed)
+    s = _base(g, n, width, height, focal=14.0)
+    spots = torch.tensor([[4.0, 4.0], [8.5, 6.0], [6.0, 7.5]], dtype=torch.float64)
+    pick = spots[torch.randint(0, 3, (n,), generator=g)] + 0.8 * torch.randn(n, 2, generator=g, dtype=torch.float64)
+    s.means = _unproject(pick[:, 0], pick[:, 1], s.means[:, 2], s.K)
+    return s
+
+
+def edge_on(seed: int = 0, n: int = 14, width: int = 12, height: int = 10) -> Scene:
+    """Normals nearly perpendicular to the viewing ray (and two exactly so)."""
+    g = torch.Generator().manual_seed(seed)
+    s = _base(g, n, width, height, focal=12.0, px_sigma=(1.0, 3.0))
+    ray = s.means / s.means.norm(dim=-1, keepdim=True)
+    side = torch.linalg.cross(ray, torch.randn(n, 3, generator=g, dtype=torch.float64), dim=-1)
+    side = side / side.norm(dim=-1, keepdim=True)
+    tilt = 1e-3 * torch.randn(n, 1, generator=g, dtype=torch.float64)
+    tilt[:2] = 0.0  # exactly edge-on: n . p = 0
+    normals = side + tilt * ray
+    s.quats = quats_with_normal(normals, g)
+    return s
+
+
+def near_plane(seed: int = 0, n: int = 14, width: int = 12, height: int = 10) -> Scene:
+    """near = 1: some centres behind it, some in front with a footprint crossing it."""
+    g = torch.Generator().manual_seed(seed)
+    s = _base(g, n, width, height, focal=10.0, z_range=(0.6, 1.8), px_sigma=(1.0, 4.0))
+    s.near = 1.0
+    s.far = 50.0
+    # Tilt some strongly so the ray-plane intersections spread in depth across the near plane.
+    s.scales = s.scales * torch.tensor([2.5, 1.0], dtype=torch.float64)
+    s.means[-1] = torch.tensor([0.1, -0.1, -1.0], dtype=torch.float64)  # behind the camera
+    return s
+
+
+def off_screen(seed: int = 0, n: int = 16, width: int = 11, height: int = 9) -> Scene:
+    """Centres up to a few pixels outside the image (footprints cut by the border)."""
+    g = torch.Generator().manual_seed(seed)
+    return _base(g, n, width, height, focal=11.0, margin=4.0, px_sigma=(0.8, 2.5))
+
+
+def one_tile_stop(seed: int = 0, n: int = 40, width: int = 8, height: int = 8) -> Scene:
+    """Many opaque, broad surfels over one 4x4 tile: every pixel of it reaches T < 1e-4."""
+    g = torch.Generator().manual_seed(seed)
+    s = _base(g, n, width, height, focal=8.0, px_sigma=(2.0, 4.0))
+    pick = 1.5 + torch.rand(n, 2, generator=g, dtype=torch.float64) * 2.0  # over pixels 0..3
+    s.means = _unproject(pick[:, 0], pick[:, 1], s.means[:, 2], s.K)
+    normals = -s.means / s.means.norm(dim=-1, keepdim=True) + 0.3 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    s.quats = quats_with_normal(normals, g)
+    s.opacities = 0.6 + 0.39 * torch.rand(n, generator=g, dtype=torch.float64)
+    s.opacities[:3] = 1.0  # alpha clamps at 0.99
+    return s
+
+
+def mixed(seed: int = 0, n: int = 30, width: int = 14, height: int = 10) -> Scene:
+    """A general scene with a background colour and a few low-opacity surfels."""
+    g = torch.Generator().manual_seed(seed)
+    s = _base(g, n, width, height, focal=12.0, margin=2.0, channels=2)
+    s.opacities[:4] = torch.tensor([0.002, 0.01, 0.03, 1.0], dtype=torch.float64)
+    s.background = torch.tensor([0.3, 0.7], dtype=torch.float64)
+    s.near = 0.5
+    s.far = 20.0
+    return s
+
+
+def fronto_parallel(width: int = 15, height: int = 13, focal: float = 10.0, depth: float = 2.0,
+                    sigma: float = 0.4, opacity: float = 0.8, offset: tuple[float, float] = (0.3, -0.2)) -> Scene:
+    """One surfel facing the camera (normal along -z); its footprint is known in closed form:
+    alpha(x, y) = o exp(-|d|^2 / (2 (f s / z)^2)) where rho_3d <= rho_2d, d the pixel offset from
+    the projected centre; its intersection depth is z everywhere."""
+    K = intrinsics(width, height, focal)
+    cx, cy = (width - 1) / 2.0 + offset[0], (height - 1) / 2.0 + offset[1]
+    mean = _unproject(torch.tensor([cx], dtype=torch.float64), torch.tensor([cy], dtype=torch.float64),
+                      torch.tensor([depth], dtype=torch.float64), K)
+    return Scene(
+        means=mean, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64),
+        scales=torch.tensor([[sigma, sigma]], dtype=torch.float64),
+        opacities=torch.tensor([opacity], dtype=torch.float64),
+        features=torch.tensor([[0.25, 0.5, 1.0]], dtype=torch.float64), K=K, width=width, height=height,
+    )
+
+
+FAMILIES: dict[str, Callable[..., Scene]] = {
+    "overlapping": overlapping,
+    "edge_on": edge_on,
+    "near_plane": near_plane,
+    "off_screen": off_screen,
+    "one_tile_stop": one_tile_stop,
+    "mixed": mixed,
+}

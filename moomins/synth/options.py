@@ -1,0 +1,138 @@
+"""Options of the synthetic generator: defaults, validation and ``key=value`` parsing."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from moomins.errors import ConfigError
+from moomins.synth.objects import OBJECTS
+from moomins.synth.render import LIGHTINGS, VARIANTS
+
+DEFAULT_INSTANCES = {"die": 40, "metal": 30, "box": 22}
+
+
+@dataclass
+class SynthOptions:
+    """Everything that defines a synthetic scene; lengths in mm, angles in degrees.
+
+    instances=0 means the object's default (die 40, metal 30, box 22). focal is in pixels
+    for a 640 px wide image and scales with ``width``. distance is from the camera to the
+    floor along the optical axis; tilt rotates the floor about the camera's x axis. gap is
+    the minimum image distance (px at 640 wide) between instances that must not overlap.
+    flip / side: fractions of boxes lying upside down / on a long side. pile_radius=0 sizes
+    the metal pile from the instance count.
+    """
+
+    object: str = "die"
+    instances: int = 0
+    width: int = 640
+    height: int = 480
+    seed: int = 0
+    out: Path | None = None
+    distance: float = 600.0
+    tilt: float = 0.0
+    focal: float = 750.0
+    spp: int = 48
+    max_depth: int = 5
+    lighting: str = "studio"
+    env: float = 1.0
+    light: float = 1.0
+    floor: tuple[float, float, float] = (0.42, 0.40, 0.36)
+    gap: float = 3.0
+    flip: float = 0.3
+    side: float = 0.1
+    pile_radius: float = 0.0
+    max_tilt: float = 35.0
+    depth_scale: float = 0.1
+    variant: str = "auto"
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        if self.object not in OBJECTS:
+            raise ConfigError(f"unknown object={self.object!r}; choose one of {', '.join(OBJECTS)}")
+        if self.instances == 0:
+            self.instances = DEFAULT_INSTANCES[self.object]
+        checks = [
+            (self.instances >= 1, "instances= must be >= 1"),
+            (16 <= self.width <= 8192 and 16 <= self.height <= 8192, "width= and height= must lie in 16..8192"),
+            (self.seed >= 0, "seed= must be >= 0"),
+            (self.distance > 0, "distance= must be > 0 (mm)"),
+            (abs(self.tilt) < 60, "tilt= must lie in (-60, 60) degrees"),
+            (self.focal > 0, "focal= must be > 0 (px at 640 wide)"),
+            (1 <= self.spp <= 65536, "spp= must lie in 1..65536"),
+            (1 <= self.max_depth <= 64, "max_depth= must lie in 1..64"),
+            (self.lighting in LIGHTINGS, f"lighting= must be one of {', '.join(LIGHTINGS)}"),
+            (self.env >= 0 and self.light >= 0, "env= and light= must be >= 0"),
+            (len(self.floor) == 3 and all(0 <= c <= 1 for c in self.floor), "floor= must be r,g,b in [0,1]"),
+            (self.gap >= 0, "gap= must be >= 0"),
+            (0 <= self.flip <= 1 and 0 <= self.side <= 1, "flip= and side= must lie in [0,1]"),
+            (self.pile_radius >= 0, "pile_radius= must be >= 0 (mm; 0 = automatic)"),
+            (0 <= self.max_tilt <= 180, "max_tilt= must lie in [0,180]"),
+            (self.depth_scale > 0, "depth_scale= must be > 0 (mm per depth unit)"),
+            (self.variant in VARIANTS, f"variant= must be one of {', '.join(VARIANTS)}"),
+            (self.out is not None, "out=DIR is required (the scene folder to write)"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(msg)
+        self.out = Path(self.out)  # type: ignore[arg-type]
+
+    def to_json(self) -> dict[str, Any]:
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) }
+        d["out"] = str(self.out)
+        d["floor"] = list(self.floor)
+        return d
+
+
+_FIELDS = {f.name: f for f in dataclasses.fields(SynthOptions)}
+
+
+def _convert(name: str, value: Any) -> Any:
+    default = SynthOptions.__dataclass_fields__[name].default
+    try:
+        if name == "out":
+            return Path(value)
+        if name == "floor":
+            if isinstance(value, str):
+                value = [float(v) for v in value.split(",")]
+            return tuple(float(v) for v in value)
+        if isinstance(default, bool):
+            if isinstance(value, str):
+                if value.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if value.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if isinstance(default, int):
+            f = float(value)
+            if f != int(f):
+                raise ValueError(value)
+            return int(f)
+        if isinstance(default, float):
+            return float(value)
+        return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"bad value {name}={value!r}") from None
+
+
+def make_options(**kwargs: Any) -> SynthOptions:
+    """Validated options from keyword values (strings from the command line are converted)."""
+    unknown = sorted(set(kwargs) - set(_FIELDS))
+    if unknown:
+        raise ConfigError(f"unknown option(s) {', '.join(unknown)}; valid: {', '.join(_FIELDS)}")
+    return SynthOptions(**{k: _convert(k, v) for k, v in kwargs.items()})
+
+
+def parse_args(argv: list[str]) -> SynthOptions:
+    """Options from ``key=value`` tokens (DESIGN.md's command line)."""
+    kwargs: dict[str, str] = {}
+    for tok in argv:
+        key, sep, value = tok.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"expected key=value, got {tok!r} (e.g. object=die instances=40 out=DIR)")
+        kwargs[key.strip()] = value.strip()
+    return make_options(**kwargs)

@@ -167,6 +167,7 @@ def read_bop_scene(
     if not kept:
         raise SceneError(f"{scene_dir}: no instance of obj_id {obj_id} in image {image_id} has "
                          f"visib_fract >= {visib_fract_min}: lower data.visib_fract_min")
+    _reject_empty_masks(scene_dir, visible, files, info, kept, layout)
 
     R, t = _poses([entries[i] for i in kept], scene_dir / layout.gt)
     visible, amodal, repair_notes = repair_gt_masks(visible, amodal, t[:, 2], files, str(scene_dir))
@@ -264,6 +265,22 @@ def _visib_fractions(info: list[dict] | None, kept: list[int], visible: np.ndarr
         computed = visible.reshape(J, -1).sum(1) / np.maximum(amodal.reshape(J, -1).sum(1), 1)
         fract = np.where(np.isnan(fract), computed, fract)
     return None if np.isnan(fract).any() else fract
+
+
+def _reject_empty_masks(scene_dir: Path, visible: np.ndarray, files: list[str],
+                        info: list[dict] | None, kept: list[int], layout: BopLayout) -> None:
+    """An empty visible mask of a kept instance is a broken file (the scene would reject it
+    too, but here the message can say what the GT info claims)."""
+    empty = np.flatnonzero(~visible.reshape(len(visible), -1).any(axis=1))
+    if not len(empty):
+        return
+    j = int(empty[0])
+    if info is not None:
+        claim = info[kept[j]].get("px_count_visib", info[kept[j]].get("visib_fract"))
+        raise SceneError(f"mask {scene_dir / files[j]} is empty although {layout.gt_info} says "
+                         f"the instance is visible ({claim}): re-create the mask file")
+    raise SceneError(f"mask {scene_dir / files[j]} is empty: remove the instance, or set "
+                     "data.visib_fract_min > 0 to leave out instances that are not visible")
 
 
 def _read_masks(scene_dir: Path, layout: BopLayout, image_id: int, kept: list[int],

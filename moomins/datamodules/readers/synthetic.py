@@ -42,7 +42,7 @@ def cache_key(obj: str, instances: int, width: int, height: int, seed: int, opti
 def read_synthetic(cfg: Mapping[str, Any]) -> MultiInstanceScene:
     """Scene reader for ``object`` ("die"), ``instances`` (10), ``width`` (640), ``height`` (480),
     ``seed`` (0), ``cache_dir`` (None: :func:`default_cache_dir`), ``options`` ({}: passed to
-    the generator) and the bop reader's ``visib_fract_min`` (0.0)."""
+    the generator) and the bop reader's ``image_id`` (0), ``obj_id`` (1), ``visib_fract_min`` (0.0)."""
     cfg = to_dict(cfg)
     options = cfg.get("options") or {}
     if not isinstance(options, Mapping):
@@ -57,7 +57,8 @@ def read_synthetic(cfg: Mapping[str, Any]) -> MultiInstanceScene:
         cache_dir=Path(cache_dir).expanduser() if cache_dir else default_cache_dir(),
         options=dict(options),
     )
-    return read_bop_scene(scene_dir, image_id=0, obj_id=1,
+    return read_bop_scene(scene_dir, image_id=get_int(cfg, "image_id", 0, minimum=0),
+                          obj_id=get_int(cfg, "obj_id", 1, minimum=0),
                           visib_fract_min=get_float(cfg, "visib_fract_min", 0.0, low=0.0, high=1.0))
 
 

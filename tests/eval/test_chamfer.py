@@ -1,0 +1,168 @@
+"""Exact point–triangle distances, similarity ICP and the Chamfer distance d_c."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from moomins.eval.chamfer import chamfer_distance
+from moomins.eval.icp import TriangleSurface, closest_points_on_triangles, icp_similarity
+from moomins.geometry import random_rotations_exact_angle, rotation_angle_deg
+
+
+def _blob(subdiv: int, scale: float = 50.0, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth shape without symmetries (bent, sheared ellipsoid), ~50 units across.
+
+    seed rotates the icosphere's tessellation before the same deformation: the same surface,
+    sampled by other vertices.
+    """
+    m = trimesh.creation.icosphere(subdiv)
+    u = m.vertices if seed is None else m.vertices @ Rotation.random(random_state=seed).as_matrix().T
+    v = u * [1.0, 0.7, 0.5]
+    v[:, 1] += 0.3 * v[:, 0] ** 2
+    v[:, 2] += 0.2 * v[:, 0] * v[:, 1]
+    return v * scale, np.asarray(m.faces)
+
+
+def _known_sim3() -> tuple[float, np.ndarray, np.ndarray]:
+    R = random_rotations_exact_angle(1, 10.0, torch.Generator().manual_seed(1))[0].numpy()
+    return 1.3, R, np.array([5.0, -3.0, 2.0])
+
+
+def _to_est(V: np.ndarray, sim3: tuple) -> np.ndarray:
+    """Vertices of the GT frame expressed in an estimate frame with x_gt = s R x_est + t."""
+    s, R, t = sim3
+    return (V - t) @ R / s
+
+
+def _assert_recovers(res_sim3: tuple, true: tuple, rel: float) -> None:
+    s, R, t = res_sim3
+    s0, R0, t0 = true
+    assert abs(s / s0 - 1) < rel
+    assert rotation_angle_deg(R @ R0.T) < rel * 10.0  # relative to the 10° rotation
+    assert np.linalg.norm(t - t0) < rel * np.linalg.norm(t0)
+
+
+def test_point_triangle_by_hand() -> None:
+    a, b, c = np.array([0.0, 0, 0]), np.array([2.0, 0, 0]), np.array([0.0, 2, 0])
+    cases = [
+        ([0.5, 0.5, 3.0], [0.5, 0.5, 0.0]),  # above the interior
+        ([1.0, -1.0, 0.0], [1.0, 0.0, 0.0]),  # beside edge ab
+        ([2.0, 2.0, 1.0], [1.0, 1.0, 0.0]),  # beyond the hypotenuse
+        ([-1.0, -1.0, -1.0], [0.0, 0.0, 0.0]),  # beyond vertex a
+        ([3.0, -0.5, 0.0], [2.0, 0.0, 0.0]),  # beyond vertex b
+    ]
+    p = np.array([q for q, _ in cases])
+    exp = np.array([e for _, e in cases])
+    n = len(p)
+    d2, q = closest_points_on_triangles(p, np.tile(a, (n, 1)), np.tile(b, (n, 1)), np.tile(c, (n, 1)))
+    assert np.allclose(q, exp, atol=1e-15) and np.allclose(d2, ((p - exp) ** 2).sum(1), atol=1e-14)
+    # Degenerate triangles: collinear (a segment) and a single point.
+    p = np.array([[1.0, 1.0, 0.0], [5.0, 0.0, 0.0]])
+    seg = [np.tile(x, (2, 1)) for x in ([0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0])]
+    d2, q = closest_points_on_triangles(p, *seg)
+    assert np.allclose(q, [[1.0, 0, 0], [2.0, 0, 0]]) and np.allclose(d2, [1.0, 9.0])
+    pt = [np.tile([1.0, 2.0, 3.0], (2, 1))] * 3
+    d2, q = closest_points_on_triangles(p, *pt)
+    assert np.allclose(q, [[1.0, 2.0, 3.0]] * 2) and np.allclose(d2, ((p - [1, 2, 3]) ** 2).sum(1))
+
+
+def test_surface_query_is_exact_against_brute_force() -> None:
+    V, F = _blob(2, scale=1.0)
+    F = np.vstack([F, [[0, 40, 90], [3, 100, 150]]])  # a few huge triangles: another radius bucket
+    surf = TriangleSurface(V, F)
+    assert len(surf._buckets) >= 2
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(400, 3)) * rng.choice([0.05, 0.5, 1.0, 5.0, 50.0], size=(400, 1))
+    d, cp, f = surf.closest(P)
+    tri = V[F]
+    M = len(F)
+    d2_all, _ = closest_points_on_triangles(
+        np.repeat(P, M, axis=0), *(np.tile(tri[:, i], (len(P), 1)) for i in range(3))
+    )
+    brute = np.sqrt(d2_all.reshape(len(P), M).min(axis=1))
+    assert np.abs(d - brute).max() < 1e-12
+    assert np.allclose(np.linalg.norm(P - cp, axis=1), d, atol=1e-12)
+    d_f, _ = closest_points_on_triangles(P, *(tri[f, i] for i in range(3)))
+    assert np.allclose(np.sqrt(d_f), d, atol=1e-12)  # the returned face is the one found
+    # Exact to the triangle, not to sampled points: a point above a face centre.
+    centre = tri[5].mean(0)
+    above = centre + surf.normals[5] * 1e-3
+    assert abs(surf.closest(above[None])[0][0] - 1e-3) < 1e-12
+    # A hint changes nothing but the time.
+    d_h, _, _ = surf.closest(P, hint=np.zeros(len(P), dtype=np.int64))
+    assert np.array_equal(d_h, d)
+
+
+def test_chamfer_of_a_mesh_with_itself_is_zero() -> None:
+    V, F = _blob(3)
+    res = chamfer_distance((V, F), trimesh.Trimesh(V, F, process=False), icp=False)
+    assert res.d_c == 0.0 and res.icp_iterations == 0 and res.icp_rms is None
+    res = chamfer_distance((V, F), (V, F))  # ICP from the moment initialisation
+    assert res.d_c < 1e-9 and res.icp_converged
+
+
+def test_sphere_radius_r_vs_r_plus_delta() -> None:
+    r, delta = 30.0, 0.5
+    small = trimesh.creation.icosphere(4, radius=r)
+    big = trimesh.creation.icosphere(4, radius=r + delta)
+    res = chamfer_distance(small, big, icp=False)
+    # Both one-sided means are δ up to the facets' tilt (cos of ~1°) and sagitta (~0.02).
+    assert abs(res.est_to_gt - delta) < 0.02 * delta and abs(res.gt_to_est - delta) < 0.05 * delta
+    assert abs(res.d_c - delta) < 0.03 * delta
+    # Rigid ICP cannot shrink the sphere: still δ (untrimmed: trimming the farther part of
+    # concentric spheres would pull them off-centre; the facets let it turn a little).
+    rigid = chamfer_distance(small, big, icp=True, with_scale=False, trim=0.0, max_icp_iter=10)
+    assert rigid.sim3[0] == 1.0 and np.abs(rigid.sim3[2]).max() < 1e-9
+    assert abs(rigid.d_c - delta) < 0.03 * delta
+    sim = chamfer_distance(small, big, icp=True)
+    assert sim.d_c < 1e-6 * r and abs(sim.sim3[0] - (r + delta) / r) < 1e-9
+
+
+def test_init_sim3_is_applied() -> None:
+    V, F = _blob(3)
+    known = _known_sim3()
+    est = (_to_est(V, known), F)
+    assert chamfer_distance(est, (V, F), init_sim3=known, icp=False).d_c < 1e-9
+    assert chamfer_distance(est, (V, F), icp=False).d_c > 1.0  # the frames differ
+
+
+def test_icp_recovers_known_similarity_same_mesh() -> None:
+    V, F = _blob(3)
+    known = _known_sim3()
+    res = chamfer_distance((_to_est(V, known), F), (V, F))  # from the moment initialisation
+    _assert_recovers(res.sim3, known, 1e-6)
+    assert res.d_c < 1e-6
+
+
+def test_icp_recovers_known_similarity_other_tessellation() -> None:
+    Vg, Fg = _blob(5)  # 10242 vertices
+    Ve, Fe = _blob(4, seed=3)  # the same surface through 2562 other vertices
+    known = _known_sim3()
+    res = chamfer_distance((_to_est(Ve, known), Fe), (Vg, Fg))
+    _assert_recovers(res.sim3, known, 1e-3)
+    assert res.icp_converged and res.d_c < 0.03  # tessellation only (shape ~50 across)
+
+
+def test_icp_with_partial_overlap_and_outliers() -> None:
+    V, F = _blob(3)
+    gt = TriangleSurface(V, F)
+    centres = V[F].mean(axis=1)
+    part = V[np.unique(F[centres[:, 0] < 0.3 * 50])]  # ~60% of the surface
+    junk = trimesh.creation.icosphere(1, radius=8).vertices + [70.0, 0.0, 0.0]  # not in the GT
+    src_gt = np.vstack([part, junk])
+    assert 0.05 < len(junk) / len(src_gt) < 0.1
+    known = _known_sim3()
+    src = _to_est(src_gt, known)
+    noise = random_rotations_exact_angle(1, 5.0, torch.Generator().manual_seed(2))[0].numpy()
+    init = (known[0] * 1.03, noise @ known[1], known[2] + [3.0, 2.0, -2.0])
+    res = icp_similarity(src, gt, init=init, trim=0.15)
+    assert res.converged and res.rms < 1e-9
+    _assert_recovers((res.scale, res.rotation, res.translation), known, 1e-6)
+    bad = icp_similarity(src, gt, init=init, trim=0.0, max_iter=30)  # the junk pulls an untrimmed ICP away
+    assert abs(bad.scale / known[0] - 1) > 1e-2
+    with pytest.raises(ValueError):
+        icp_similarity(src, gt, trim=1.0)

@@ -77,11 +77,12 @@ def repair_gt_masks(
             "visible masks disjoint"
         )
     # Give each shared pixel to its nearest claimant: rank instances by depth, keep the first.
+    # Only the P shared pixels are touched, so memory stays O(J·P), not O(J·H·W).
     rank = np.argsort(np.argsort(depth_order, kind="stable"), kind="stable")
-    claim_rank = np.where(visible, rank[:, None, None], J)
-    winner = np.argmin(claim_rank, axis=0)
-    owned = np.arange(J)[:, None, None] == winner[None]
-    visible = np.where(shared[None], visible & owned, visible)
+    winner = np.argmin(np.where(flat, rank[:, None], J), axis=0)  # (P,)
+    visible = visible.copy()
+    rows, cols = np.nonzero(shared)
+    visible[:, rows, cols] = np.arange(J)[:, None] == winner[None]
     notes.append(f"gave {int(shared.sum())} pixels shared by visible masks to the instance "
                  "nearest the camera (rounding in the GT masks)")
     return visible, amodal, notes

@@ -40,7 +40,7 @@ def cache_key(obj: str, instances: int, width: int, height: int, seed: int, opti
 
 @SCENE_READERS.register("synthetic")
 def read_synthetic(cfg: Mapping[str, Any]) -> MultiInstanceScene:
-    """Scene reader for ``object`` ("die"), ``instances`` (10), ``width`` (640), ``height`` (480),
+    """Scene reader for ``object`` ("die"), ``instances`` (20), ``width`` (320), ``height`` (240),
     ``seed`` (0), ``cache_dir`` (None: :func:`default_cache_dir`), ``options`` ({}: passed to
     the generator) and the bop reader's ``image_id`` (0), ``obj_id`` (1), ``visib_fract_min`` (0.0)."""
     cfg = to_dict(cfg)
@@ -50,9 +50,9 @@ def read_synthetic(cfg: Mapping[str, Any]) -> MultiInstanceScene:
     cache_dir = get_str(cfg, "cache_dir", None)
     scene_dir = ensure_synthetic_scene(
         obj=get_str(cfg, "object", "die"),
-        instances=get_int(cfg, "instances", 10, minimum=1),
-        width=get_int(cfg, "width", 640, minimum=1),
-        height=get_int(cfg, "height", 480, minimum=1),
+        instances=get_int(cfg, "instances", 20, minimum=1),
+        width=get_int(cfg, "width", 320, minimum=1),
+        height=get_int(cfg, "height", 240, minimum=1),
         seed=get_int(cfg, "seed", 0),
         cache_dir=Path(cache_dir).expanduser() if cache_dir else default_cache_dir(),
         options=dict(options),

@@ -1,0 +1,110 @@
+"""Instance-dropout masks and the masked reference and render (MooMIns Sec. 4.4, Eqs. 1-3).
+
+Pure tensor functions, importing only torch: the datamodule (which may not import the model) and
+the model both use them.
+
+Notation (Sec. 4.4 "Instance Dropout"): Q is the set of kept instances, D the dropped ones;
+M_v,j / M_a,j the visible / amodal reference mask of instance j.
+
+    M_v,drop  = OR_{d in D} M_v,d          M_v,kept = OR_{q in Q} M_v,q
+    M_a,kept  = OR_{q in Q} M_a,q          M_diff,kept = M_a,kept AND NOT M_v,kept
+
+Random background. The paper composites both images over a random background colour bg, drawn
+anew each step, and omits it from Eqs. 1-3 "for the sake of clarity". Written out:
+
+    I_ref,mask = I_ref ⊙ M_v,kept + bg ⊙ (1 − M_v,kept)                          (Eq. 1)
+    I_est,mask = keep ⊙ C_pre + bg ⊙ (1 − keep ⊙ α),  keep = (1 − M_diff,kept)(1 − M_v,drop)
+                                                                                  (Eqs. 2-3)
+
+with C_pre the premultiplied shaded colour (no background) and α the rendered opacity
+(M_a,kept^est of the paper). Why the background enters exactly this way:
+- A pixel masked out on the render side (keep = 0: a kept instance hidden by the bin or by a
+  dropped instance) is exactly bg there, and so is the reference (M_v,kept = 0 there): the pixel
+  carries no loss and no gradient, whatever the surfels do behind the occluder.
+- A background pixel outside every mask has keep = 1: the render is its colour composited over
+  bg, C_pre + (1 − α) bg, compared with bg itself. Any opacity there shows as a difference from a
+  colour that changes every step, so a surfel cannot "hide" by being black (or any fixed colour),
+  the random-background argument of GaussianObject and the paper.
+- Inside the visible masks of kept instances (keep = 1, M_v,kept = 1) the render composited over
+  bg is compared with the photo: under-opaque surfels let bg through and are penalised.
+
+Masks are float tensors in {0, 1} of shape (H, W) (or (H, W, 1)); images are (H, W, C).
+Visible masks of different instances are assumed disjoint (a pixel shows one instance).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def _as_channel_mask(mask: Tensor, like: Tensor) -> Tensor:
+    """A (H, W) or (H, W, 1) mask as (H, W, 1) in the dtype of ``like``."""
+    if mask.dim() == 2:
+        mask = mask[..., None]
+    return mask.to(like.dtype)
+
+
+def aggregate_masks(visible: Tensor, amodal: Tensor, kept: Tensor) -> dict[str, Tensor]:
+    """The aggregated masks of instance dropout (Sec. 4.4 "Instance Dropout").
+
+    Args:
+        visible: (J, H, W) visible masks M_v,j (bool or {0, 1}).
+        amodal: (J, H, W) amodal masks M_a,j.
+        kept: (J,) bool, True for the kept instances Q.
+
+    Returns:
+        dict of float32 (H, W) masks in {0, 1}: ``m_v_kept``, ``m_a_kept``, ``m_diff_kept``
+        (= M_a,kept AND NOT M_v,kept) and ``m_v_drop``.
+    """
+    if visible.shape != amodal.shape or visible.dim() != 3 or tuple(kept.shape) != (visible.shape[0],):
+        raise ValueError(
+            f"aggregate_masks: need visible, amodal (J, H, W) and kept (J,), got "
+            f"{tuple(visible.shape)}, {tuple(amodal.shape)}, {tuple(kept.shape)}"
+        )
+    vis, amo, keep = visible.bool(), amodal.bool(), kept.bool()
+    m_v_kept = vis[keep].any(dim=0)
+    m_a_kept = amo[keep].any(dim=0)
+    m_v_drop = vis[~keep].any(dim=0)
+    # any() over an empty selection is False everywhere: no kept or no dropped instance is fine.
+    return {
+        "m_v_kept": m_v_kept.float(),
+        "m_a_kept": m_a_kept.float(),
+        "m_diff_kept": (m_a_kept & ~m_v_kept).float(),
+        "m_v_drop": m_v_drop.float(),
+    }
+
+
+def masked_reference(image: Tensor, m_v_kept: Tensor, background: Tensor) -> Tensor:
+    """I_ref,mask = I_ref ⊙ M_v,kept + bg ⊙ (1 − M_v,kept), Eq. (1) of MooMIns Sec. 4.4 with its background.
+
+    Args:
+        image: (H, W, C) reference photo.
+        m_v_kept: (H, W) visible masks of the kept instances.
+        background: (C,) this step's random background colour.
+
+    Returns:
+        (H, W, C).
+    """
+    m = _as_channel_mask(m_v_kept, image)
+    return image * m + background.to(image.dtype) * (1.0 - m)
+
+
+def masked_render(c_pre: Tensor, alpha: Tensor, m_diff_kept: Tensor, m_v_drop: Tensor, background: Tensor) -> Tensor:
+    """I_est,mask = keep ⊙ C_pre + bg ⊙ (1 − keep ⊙ α), Eqs. (2)-(3) of MooMIns Sec. 4.4 with the background.
+
+    keep = (1 − M_diff,kept)(1 − M_v,drop): Eq. 2 removes kept instances' parts hidden by outside
+    objects (the bin), Eq. 3 removes parts hidden by dropped instances.
+
+    Args:
+        c_pre: (H, W, C) premultiplied shaded colour, rendered without background.
+        alpha: (H, W, 1) rendered opacity.
+        m_diff_kept: (H, W) M_a,kept AND NOT M_v,kept.
+        m_v_drop: (H, W) visible masks of the dropped instances.
+        background: (C,) this step's random background colour (the same as the reference's).
+
+    Returns:
+        (H, W, C).
+    """
+    keep = (1.0 - _as_channel_mask(m_diff_kept, c_pre)) * (1.0 - _as_channel_mask(m_v_drop, c_pre))
+    return keep * c_pre + background.to(c_pre.dtype) * (1.0 - keep * alpha)

@@ -73,18 +73,19 @@ def test_point_triangle_by_hand() -> None:
 def test_surface_query_is_exact_against_brute_force() -> None:
     V, F = _blob(2, scale=1.0)
     F = np.vstack([F, [[0, 40, 90], [3, 100, 150]]])  # a few huge triangles: another radius bucket
-    surf = TriangleSurface(V, F)
-    assert len(surf._buckets) >= 2
     rng = np.random.default_rng(0)
     P = rng.normal(size=(400, 3)) * rng.choice([0.05, 0.5, 1.0, 5.0, 50.0], size=(400, 1))
-    d, cp, f = surf.closest(P)
     tri = V[F]
     M = len(F)
     d2_all, _ = closest_points_on_triangles(
         np.repeat(P, M, axis=0), *(np.tile(tri[:, i], (len(P), 1)) for i in range(3))
     )
     brute = np.sqrt(d2_all.reshape(len(P), M).min(axis=1))
-    assert np.abs(d - brute).max() < 1e-12
+    for k0 in (1, 8):  # k0 = 1: the nearest centroid is often not the closest face, widening must find it
+        surf = TriangleSurface(V, F, k0=k0)
+        d, cp, f = surf.closest(P)
+        assert np.abs(d - brute).max() < 1e-12
+    assert len(surf._buckets) >= 2
     assert np.allclose(np.linalg.norm(P - cp, axis=1), d, atol=1e-12)
     d_f, _ = closest_points_on_triangles(P, *(tri[f, i] for i in range(3)))
     assert np.allclose(np.sqrt(d_f), d, atol=1e-12)  # the returned face is the one found

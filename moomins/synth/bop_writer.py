@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import uuid
 from collections.abc import Iterator
@@ -32,8 +33,14 @@ OBJ_ID = 1
 IM_ID = 0
 
 
+_NUMBER_LIST = re.compile(r"\[\s+([-+0-9.eE,\s]+?)\s+\]")
+
+
 def _dump(path: Path, obj: Any) -> None:
-    path.write_text(json.dumps(obj, indent=1) + "\n")
+    """JSON with one object field per line but number lists (K, R, t, bboxes) on one line."""
+    text = json.dumps(obj, indent=1)
+    text = _NUMBER_LIST.sub(lambda m: "[" + ", ".join(x.strip() for x in m.group(1).split(",")) + "]", text)
+    path.write_text(text + "\n")
 
 
 def _imwrite(path: Path, img: np.ndarray) -> None:
@@ -118,7 +125,7 @@ def write_model(models_dir: Path, model: ObjectModel) -> Path | None:
     }
     # Textures break the die's and the box's geometric symmetries: BOP then lists none.
     if model.symmetries_discrete:
-        info["symmetries_discrete"] = [np.round(T, 12).ravel().tolist() for T in model.symmetries_discrete]
+        info["symmetries_discrete"] = [(np.round(T, 12) + 0.0).ravel().tolist() for T in model.symmetries_discrete]
     if model.symmetries_continuous:
         info["symmetries_continuous"] = model.symmetries_continuous
     _dump(models_dir / "models_info.json", {str(OBJ_ID): info})

@@ -98,6 +98,18 @@ def _hull2d(p: np.ndarray) -> np.ndarray:
     return p[ConvexHull(p).vertices]
 
 
+def _area(poly: np.ndarray) -> float:
+    x, y = poly[:, 0], poly[:, 1]
+    return float(abs(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) / 2)
+
+
+def _grow(poly: np.ndarray, d: float) -> np.ndarray:
+    """The polygon scaled about its centroid so that its mean radius grows by ``d``."""
+    c = poly.mean(0)
+    r = np.linalg.norm(poly - c, axis=1).mean()
+    return c + (poly - c) * (r + d) / max(r, 1e-9)
+
+
 def _polys_apart(a: np.ndarray, b: np.ndarray, gap: float) -> bool:
     """True if convex polygons a, b are separated by at least ``gap`` along an edge normal."""
     for poly in (a, b):
@@ -127,7 +139,22 @@ def place_resting(model: ObjectModel, n: int, K: np.ndarray, width: int, height:
     """``n`` poses T_c_o (R (3,3), t (3,) mm) resting on the floor, disjoint in the image."""
     lo, hi = _sample_region(K, width, height, floor)
     lift = 1e-3 * model.radius  # keeps the resting face off the floor plane (no coplanar faces)
+    # Random sequential packing jams near half the area: fail at once rather than after
+    # thousands of rejections when the instances clearly cannot fit.
+    area = 0.0
+    for _ in range(8):
+        R_f, h = _rest_rotation(model, rng)
+        R, t = floor.to_camera(R_f, np.r_[(lo + hi) / 2, h + lift])
+        poly = _hull2d(_project(K, model.vertices @ R.T + t))
+        area += _area(_grow(poly, gap_px / 2)) / 8
+    if n * area > 0.45 * width * height:
+        raise ConfigError(
+            f"instances={n} {model.name}s cover {n * area / (width * height):.0%} of the image; at most "
+            "~45% fits without overlap: lower instances= or raise distance="
+        )
     poses, polys = [], []
+    centres = np.zeros((0, 2))
+    radii = np.zeros(0)
     for i in range(n):
         for _ in range(max_tries):
             R_f, h = _rest_rotation(model, rng)
@@ -137,7 +164,11 @@ def place_resting(model: ObjectModel, n: int, K: np.ndarray, width: int, height:
             if (uv.min(0) < margin_px).any() or (uv.max(0) > np.array([width - 1, height - 1]) - margin_px).any():
                 continue
             poly = _hull2d(uv)
-            if all(_polys_apart(poly, q, gap_px) for q in polys):
+            c = poly.mean(0)
+            r = float(np.linalg.norm(poly - c, axis=1).max())
+            # Only polygons whose bounding circles come within the gap need the exact test.
+            close = np.nonzero(np.linalg.norm(centres - c, axis=1) < radii + r + gap_px)[0]
+            if all(_polys_apart(poly, polys[k], gap_px) for k in close):
                 break
         else:
             raise ConfigError(
@@ -146,6 +177,8 @@ def place_resting(model: ObjectModel, n: int, K: np.ndarray, width: int, height:
             )
         poses.append((R, t))
         polys.append(poly)
+        centres = np.vstack([centres, c])
+        radii = np.r_[radii, r]
     return poses
 
 

@@ -1,0 +1,371 @@
+"""Offline instance segmentation without learned weights (``segmenter=classical``).
+
+The scene of a bin-picking photo is a plain support (a tray, a belt, a floor) with many copies
+of one object on it. The algorithm:
+
+1. **Background model.** A smooth colour field (a quadratic polynomial in the pixel position,
+   per Lab channel) fitted robustly: first to the image border, then iteratively to every pixel
+   the current model calls background. Its residual covariance is estimated from the inliers
+   (median absolute deviation, so objects in the fit do not inflate it).
+2. **Foreground.** Pixels whose Mahalanobis distance to the background colour exceeds
+   ``threshold``. A shadow (the support, darker, same chromaticity) is not foreground: a pixel
+   darker than the background whose chromaticity distance is small is rejected unless it lies
+   inside an object's filled region.
+3. **Morphology.** Opening removes speckles of render or sensor noise, closing bridges thin
+   gaps inside an object, holes (dark ink, a specular patch matching the support) are filled.
+4. **Boundary refinement.** Pixels on a silhouette mix object and support colours; their mixing
+   fraction is estimated from the colour of the object just inside and of the background model,
+   and a pixel belongs to the object when the object covers at least half of it. This matches
+   the point-sampled masks of a renderer and the half-pixel a threshold would add outside.
+5. **Instances.** Connected components; a component much larger than the typical instance or
+   far from convex (touching instances) is split by a watershed on its distance transform,
+   seeded at distance maxima at least about one instance radius apart. Components much smaller
+   than the typical instance are fragments: rejected and reported.
+
+Sizes are relative to the median component (the instances are identical objects), so the same
+settings work at any resolution. Everything here is numpy / OpenCV / scikit-image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy import ndimage
+
+from moomins.errors import SceneError
+
+
+@dataclass
+class ClassicalOptions:
+    """Settings of :func:`segment_classical` (config keys of ``conf/segmenter/classical.yaml``).
+
+    threshold: Mahalanobis distance (robust sigmas) above which a pixel differs from the support.
+    shadow_angle: a pixel darker than the support whose RGB direction is within this many
+        degrees of the support's is shadow-like (0: no shadow handling) ...
+    shadow_darkest: ... unless it has less than this fraction of the support's brightness.
+    border: width of the border strip that seeds the background fit, as a fraction of min(H, W).
+    poly_degree: degree of the background colour field (0: one colour).
+    open_px, close_px: radii of the opening / closing, pixels at 640 px width (scaled).
+    refine_boundary: estimate the coverage of silhouette pixels (step 4).
+    split: split touching instances with a watershed.
+    split_area: a component larger than this many median areas is split.
+    split_solidity: a component whose area / convex-hull area is below this is split.
+    min_area: components smaller than this fraction of the median area are fragments.
+    max_area: components larger than this many median areas after splitting are reported
+        (kept: one may be a group the watershed could not separate).
+    min_pixels: absolute lower bound on an instance's area.
+    """
+
+    threshold: float = 6.0
+    shadow_angle: float = 2.0
+    shadow_darkest: float = 0.3
+    border: float = 0.02
+    poly_degree: int = 2
+    open_px: float = 1.0
+    close_px: float = 2.0
+    refine_boundary: bool = False
+    split: bool = True
+    split_area: float = 1.6
+    split_solidity: float = 0.88
+    min_area: float = 0.2
+    max_area: float = 3.0
+    min_pixels: int = 20
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> "ClassicalOptions":
+        """Options from a mapping (unknown keys other than ``name`` are an error)."""
+        from moomins.errors import ConfigError
+
+        values = {k: v for k, v in dict(cfg or {}).items() if k not in ("name", "_target_")}
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ConfigError(f"unknown segmenter.{unknown[0]} for segmenter=classical; known keys: "
+                              f"{', '.join(sorted(known))}")
+        options = cls(**values)
+        if options.threshold <= 0 or options.min_area < 0 or options.split_area <= 1:
+            raise ConfigError("segmenter.threshold must be > 0, min_area >= 0 and split_area > 1")
+        return options
+
+
+@dataclass
+class ClassicalResult:
+    """Masks (J, H, W) bool in raster order of their centroids, and what happened."""
+
+    masks: np.ndarray
+    report: dict[str, Any] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------- colour
+def _to_lab(image: np.ndarray) -> np.ndarray:
+    """(H, W, 3) Lab (L 0..100) for colour, (H, W, 1) L for grey images; float32."""
+    if image.shape[2] == 1:
+        return (image * 100.0).astype(np.float32)
+    return cv2.cvtColor(np.ascontiguousarray(image, dtype=np.float32), cv2.COLOR_RGB2LAB)
+
+
+def _design(xs: np.ndarray, ys: np.ndarray, degree: int) -> np.ndarray:
+    """Polynomial features of the normalised pixel coordinates, (N, terms)."""
+    columns = [np.ones_like(xs)]
+    for d in range(1, degree + 1):
+        for i in range(d + 1):
+            columns.append(xs ** (d - i) * ys ** i)
+    return np.stack(columns, axis=1)
+
+
+class BackgroundModel:
+    """A smooth per-channel colour field with a robust residual scale.
+
+    mean(u, v) is a polynomial in the pixel position; ``sigma`` (C,) the robust standard
+    deviation of the residuals of the pixels it was fitted to.
+    """
+
+    def __init__(self, lab: np.ndarray, seed_mask: np.ndarray, degree: int, iterations: int = 4,
+                 threshold: float = 6.0, sample: int = 60000) -> None:
+        H, W, C = lab.shape
+        self.shape = (H, W)
+        self.degree = degree
+        yy, xx = np.mgrid[0:H, 0:W]
+        self._x = (xx.ravel() / max(W - 1, 1) - 0.5).astype(np.float64)
+        self._y = (yy.ravel() / max(H - 1, 1) - 0.5).astype(np.float64)
+        values = lab.reshape(-1, C).astype(np.float64)
+        rng = np.random.default_rng(0)
+        inliers = seed_mask.ravel().copy()
+        for _ in range(iterations):
+            index = np.flatnonzero(inliers)
+            if len(index) < 50:
+                raise SceneError("the background could not be modelled: fewer than 50 pixels look like "
+                                 "the support; use segmenter=files (masks from files) or segmenter=sam3")
+            if len(index) > sample:
+                index = rng.choice(index, sample, replace=False)
+            A = _design(self._x[index], self._y[index], degree)
+            self.coef, *_ = np.linalg.lstsq(A, values[index], rcond=None)
+            residual = values[index] - A @ self.coef
+            # MAD → sigma; a floor keeps a perfectly flat synthetic support from dividing by 0.
+            self.sigma = np.maximum(1.4826 * np.median(np.abs(residual), axis=0), 0.25)
+            inliers = self.distance(lab) < threshold
+
+    def mean(self) -> np.ndarray:
+        """(H, W, C) modelled background colour."""
+        A = _design(self._x, self._y, self.degree)
+        return (A @ self.coef).reshape(self.shape + (self.coef.shape[1],)).astype(np.float32)
+
+    def residual(self, lab: np.ndarray) -> np.ndarray:
+        """(H, W, C) residuals in robust sigmas."""
+        return (lab - self.mean()) / self.sigma.astype(np.float32)
+
+    def distance(self, lab: np.ndarray) -> np.ndarray:
+        """(H·W,) Mahalanobis distance (diagonal, robust sigmas) of every pixel."""
+        return np.sqrt((self.residual(lab) ** 2).sum(axis=2)).ravel()
+
+
+def _shadow_like(image: np.ndarray, background_lab: np.ndarray, angle_deg: float,
+                 darkest: float) -> np.ndarray:
+    """(H, W) bool: the support seen through a shadow (a darker copy of its colour).
+
+    Shading scales the support's RGB by a factor k < 1 and keeps its direction; grey and white
+    parts of an object can look the same, so this only keeps such pixels from STARTING a
+    region: inside an object they come back with the hole filling.
+    """
+    background = cv2.cvtColor(background_lab, cv2.COLOR_LAB2RGB).astype(np.float32)
+    pixel = image.astype(np.float32)
+    norm_p = np.linalg.norm(pixel, axis=2)
+    norm_b = np.maximum(np.linalg.norm(background, axis=2), 1e-6)
+    cos = (pixel * background).sum(axis=2) / np.maximum(norm_p * norm_b, 1e-6)
+    k = norm_p / norm_b
+    return (cos > np.cos(np.radians(angle_deg))) & (k < 1.0) & (k > darkest)
+
+
+# ---------------------------------------------------------------------- morphology
+def _disk(radius: float) -> np.ndarray:
+    r = max(int(round(radius)), 0)
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def _clean(foreground: np.ndarray, open_r: float, close_r: float) -> np.ndarray:
+    mask = foreground.astype(np.uint8)
+    if open_r >= 0.5:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _disk(open_r))
+    if close_r >= 0.5:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _disk(close_r))
+    return ndimage.binary_fill_holes(mask > 0)
+
+
+def _refine_boundary(mask: np.ndarray, lab: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """Re-decide the pixels within one pixel of the silhouette by their coverage (step 4)."""
+    inner = cv2.erode(mask.astype(np.uint8), _disk(1)) > 0
+    core = cv2.erode(inner.astype(np.uint8), _disk(1)) > 0
+    band = cv2.dilate(mask.astype(np.uint8), _disk(1)) > 0
+    band &= ~core
+    if not band.any() or not core.any():
+        return mask
+    # The object colour next to a boundary pixel: the nearest core pixel's colour.
+    _, (iy, ix) = ndimage.distance_transform_edt(~core, return_indices=True)
+    v, u = np.nonzero(band)
+    obj = lab[iy[v, u], ix[v, u]]
+    bg = background[v, u]
+    pix = lab[v, u]
+    direction = obj - bg
+    norm2 = (direction ** 2).sum(axis=1)
+    alpha = ((pix - bg) * direction).sum(axis=1) / np.maximum(norm2, 1e-6)
+    refined = mask.copy()
+    # A boundary pixel whose object and support colours are too close to tell keeps its label.
+    decided = norm2 > 25.0
+    refined[v[decided], u[decided]] = alpha[decided] >= 0.5
+    return ndimage.binary_fill_holes(refined)
+
+
+# ---------------------------------------------------------------------- instances
+def _components(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    return count, labels, stats[:, cv2.CC_STAT_AREA]
+
+
+def _solidity(component: np.ndarray) -> float:
+    points = cv2.findNonZero(component.astype(np.uint8))
+    hull = cv2.convexHull(points)
+    hull_area = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0  # pixel areas
+    return float(component.sum() / hull_area)
+
+
+def _split(component: np.ndarray, radius: float) -> list[np.ndarray]:
+    """Watershed of one component on its distance transform; [component] if it does not split."""
+    from skimage.feature import peak_local_max
+    from skimage.segmentation import watershed
+
+    dist = ndimage.distance_transform_edt(component)
+    # Seeds: distance maxima of a sizeable fraction of an instance radius, about a radius apart.
+    peaks = peak_local_max(dist, min_distance=max(int(0.7 * radius), 2),
+                           threshold_abs=0.35 * radius, labels=component.astype(np.int32),
+                           exclude_border=False)
+    if len(peaks) < 2:
+        return [component]
+    markers = np.zeros(component.shape, np.int32)
+    markers[tuple(peaks.T)] = np.arange(1, len(peaks) + 1)
+    labels = watershed(-dist, markers, mask=component)
+    return [labels == k for k in range(1, len(peaks) + 1) if (labels == k).any()]
+
+
+def _box(mask: np.ndarray, pad: int) -> tuple[slice, slice]:
+    ys, xs = np.nonzero(mask)
+    H, W = mask.shape
+    return (slice(max(ys.min() - pad, 0), min(ys.max() + pad + 1, H)),
+            slice(max(xs.min() - pad, 0), min(xs.max() + pad + 1, W)))
+
+
+def _hull(mask: np.ndarray) -> np.ndarray:
+    """The filled convex hull of ``mask`` (pixel centres inside or on the hull)."""
+    hull = cv2.convexHull(cv2.findNonZero(mask.astype(np.uint8)))
+    out = np.zeros(mask.shape, np.uint8)
+    cv2.fillConvexPoly(out, hull, 1)
+    return out > 0
+
+
+def _largest(mask: np.ndarray) -> np.ndarray:
+    count, labels, areas = _components(mask)
+    if count <= 2:
+        return mask
+    return labels == 1 + int(np.argmax(areas[1:]))
+
+
+def _complete(core: np.ndarray, weak: np.ndarray, taken: np.ndarray) -> np.ndarray:
+    """An instance from its core: the core plus the pixels inside the core's convex hull that
+    differ from the support (grey or shadowed parts of the object), then holes filled.
+
+    Shadows outside the hull stay out; a non-convex object keeps its concavities wherever the
+    support shows through them (those pixels do not differ from the support)."""
+    return ndimage.binary_fill_holes(core | (weak & _hull(core) & ~taken))
+
+
+def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None) -> ClassicalResult:
+    """Instance masks of the objects on a plain support in ``image`` (H, W, C) float32 [0, 1].
+
+    Raises :class:`~moomins.errors.SceneError` when nothing or only fragments stand out.
+    """
+    options = options or ClassicalOptions()
+    H, W = image.shape[:2]
+    scale = W / 640.0
+    lab = _to_lab(image)
+    strip = max(2, int(round(options.border * min(H, W))))
+    seed = np.zeros((H, W), bool)
+    seed[:strip], seed[-strip:], seed[:, :strip], seed[:, -strip:] = True, True, True, True
+    model = BackgroundModel(lab, seed, options.poly_degree, threshold=options.threshold)
+    background = model.mean()
+    distance = np.sqrt((model.residual(lab) ** 2).sum(axis=2))
+    weak = distance > options.threshold
+    strong = weak
+    if image.shape[2] == 3 and options.shadow_angle > 0:
+        strong = weak & ~_shadow_like(image, background, options.shadow_angle, options.shadow_darkest)
+    cores = _clean(strong, options.open_px * scale, options.close_px * scale)
+
+    count, labels, areas = _components(cores)
+    if count <= 1:
+        raise SceneError("segmenter=classical found no object: nothing differs from the support "
+                         f"by more than segmenter.threshold={options.threshold}; lower it or use "
+                         "segmenter=files or segmenter=sam3")
+    report: dict[str, Any] = {"name": "classical", "components": int(count - 1), "split": 0,
+                              "fragments": [], "oversized": [],
+                              "background_sigma": [float(v) for v in model.sigma]}
+    pad = int(np.ceil(2 * scale)) + 2
+    pieces: list[tuple[tuple[slice, slice], np.ndarray]] = []
+    for k in range(1, count):
+        if areas[k] < options.min_pixels:
+            report["fragments"].append({"area": int(areas[k]), "centre": None, "stage": "core"})
+            continue
+        box = _box(labels == k, pad)
+        core = labels[box] == k
+        taken = (labels[box] > 0) & ~core
+        pieces.append((box, _complete(core, weak[box], taken)))
+
+    typical = float(np.median([m.sum() for _, m in pieces])) if pieces else 1.0
+    if options.split and pieces:
+        radius = np.sqrt(typical / np.pi)
+        result = []
+        for box, piece in pieces:
+            area = piece.sum()
+            if area > options.split_area * typical or (
+                    area > 0.5 * typical and _solidity(piece) < options.split_solidity):
+                parts = _split(piece, radius)
+                report["split"] += len(parts) - 1
+                if len(parts) > 1:
+                    # Re-complete each part from its own core: the pair's hull spans the shadow
+                    # between the two instances, each part's hull does not.
+                    parts = [_complete(part & cores[box], weak[box] & part, np.zeros_like(part))
+                             if (part & cores[box]).sum() >= 3 else part for part in parts]
+                result.extend((box, part) for part in parts)
+            else:
+                result.append((box, piece))
+        pieces = result
+        typical = float(np.median([m.sum() for _, m in pieces]))
+
+    kept = []
+    occupied = np.zeros((H, W), bool)
+    for box, piece in pieces:
+        if options.refine_boundary:
+            piece = _largest(_refine_boundary(piece, lab[box], background[box]))
+        full = np.zeros((H, W), bool)
+        full[box] = piece
+        full &= ~occupied  # refinement may reach a neighbour's boundary pixel: first come keeps it
+        occupied |= full
+        area = int(full.sum())
+        if area == 0:
+            continue
+        ys, xs = np.nonzero(full)
+        centre = (float(xs.mean()), float(ys.mean()))
+        if area < max(options.min_area * typical, options.min_pixels):
+            report["fragments"].append({"area": area, "centre": centre, "stage": "instance"})
+            continue
+        if area > options.max_area * typical:
+            report["oversized"].append({"area": area, "centre": centre})
+        kept.append((centre[1], centre[0], full))
+    if not kept:
+        raise SceneError("segmenter=classical found only fragments; lower segmenter.min_area or use "
+                         "segmenter=files or segmenter=sam3")
+    kept.sort(key=lambda item: (item[0], item[1]))
+    masks = np.stack([piece for _, _, piece in kept])
+    report["instances"] = len(masks)
+    report["median_area"] = typical
+    return ClassicalResult(masks=masks, report=report)

@@ -1,0 +1,176 @@
+"""The segmenters: a scene (with or without masks) → the same scene with instance masks.
+
+Every segmenter is ``f(scene, cfg) -> MultiInstanceScene`` registered in ``SEGMENTERS``:
+
+- ``gt``: keep the masks the reader loaded (ground truth for BOP and synthetic scenes);
+- ``files``: masks from ``cfg.path`` (a PNG per instance, a label image or COCO RLE/polygon
+  JSON; see :mod:`moomins.init.mask_files`), optional ``cfg.amodal`` in the same format;
+- ``classical``: offline segmentation of objects on a plain support (:mod:`moomins.init.classical`);
+- ``sam3``: SAM 3 prompted with ``cfg.prompt`` from the local ``cfg.checkpoint`` (:mod:`moomins.init.sam3`).
+
+The returned scene has new masks (``scene.with_masks``, which drops GT poses: the instances are
+in another order). Amodal masks equal the visible ones unless given. Overlapping masks are made
+disjoint (a pixel goes to the mask of higher score, or the smaller mask) and empty ones
+dropped. Instance ids: ``classical`` numbers its instances 0..J-1 in raster order of their
+centroids (top to bottom, then left to right); ``files`` keeps the files' ids (file position,
+label value, COCO ``id``); ``sam3`` numbers by descending score. Evaluation matches the new
+masks to the GT ones by IoU against the ORIGINAL scene (:func:`moomins.eval.correspondence.match_by_iou`).
+
+The report of a run (what was found, fragments rejected, overlaps resolved) is returned by
+:func:`segment` and appended, one line, to the scene's ``notes``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+
+from moomins.errors import ConfigError, SceneError
+from moomins.init.classical import ClassicalOptions, segment_classical
+from moomins.init.mask_files import read_mask_source
+from moomins.registry import SEGMENTERS
+from moomins.scene import MultiInstanceScene
+
+
+def _cfg(cfg: Any) -> dict[str, Any]:
+    if cfg is None:
+        return {}
+    if hasattr(cfg, "items") and not isinstance(cfg, dict):
+        try:
+            from omegaconf import OmegaConf
+
+            return dict(OmegaConf.to_container(cfg, resolve=True))  # type: ignore[arg-type]
+        except (ImportError, ValueError):
+            return dict(cfg.items())
+    return dict(cfg)
+
+
+def make_disjoint(masks: np.ndarray, priority: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """Give each pixel claimed by several masks to one of them.
+
+    masks (J, H, W) bool; priority (J,) higher wins (None: the smaller mask wins, as an
+    occluder's visible mask tends to be whole while the occluded one is the larger, looser
+    guess). Returns the disjoint masks and the number of pixels reassigned.
+    """
+    J = len(masks)
+    if J < 2:
+        return masks, 0
+    counts = masks.sum(axis=0)
+    shared = counts > 1
+    if not shared.any():
+        return masks, 0
+    if priority is None:
+        priority = -masks.reshape(J, -1).sum(axis=1).astype(np.float64)
+    order = np.argsort(-np.asarray(priority, dtype=np.float64), kind="stable")
+    rank = np.empty(J, np.int64)
+    rank[order] = np.arange(J)
+    ys, xs = np.nonzero(shared)
+    claims = masks[:, ys, xs]  # (J, P)
+    ranks = np.where(claims, rank[:, None], J)
+    winner = ranks.argmin(axis=0)
+    out = masks.copy()
+    out[:, ys, xs] = False
+    out[winner, ys, xs] = True
+    return out, int(shared.sum())
+
+
+def finish(scene: MultiInstanceScene, visible: np.ndarray, amodal: np.ndarray | None,
+           ids: np.ndarray, names: list[str] | None, report: dict[str, Any],
+           priority: np.ndarray | None = None) -> tuple[MultiInstanceScene, dict[str, Any]]:
+    """Disjoint, non-empty masks into the scene; the report completed."""
+    visible = np.asarray(visible, dtype=bool)
+    if visible.ndim != 3 or visible.shape[1:] != (scene.height, scene.width):
+        raise SceneError(f"the segmenter returned masks of shape {visible.shape}; expected "
+                         f"(J, {scene.height}, {scene.width})")
+    visible, reassigned = make_disjoint(visible, priority)
+    report["overlap_pixels_reassigned"] = reassigned
+    keep = visible.reshape(len(visible), -1).any(axis=1)
+    report["empty_dropped"] = int((~keep).sum())
+    if not keep.any():
+        raise SceneError(f"segmenter={report.get('name')} produced no instance mask for {scene.source}")
+    visible = visible[keep]
+    ids = np.asarray(ids, np.int64)[keep]
+    names = [n for n, k in zip(names, keep) if k] if names is not None else None
+    if amodal is not None:
+        amodal = np.asarray(amodal, dtype=bool)[keep] | visible
+    report["instances"] = int(len(visible))
+    new = scene.with_masks(visible, amodal, ids, names)
+    new.notes.append(f"segmenter={report.get('name')}: {len(visible)} instances"
+                     + (f", {len(report['fragments'])} fragments rejected" if report.get("fragments") else "")
+                     + (f", {reassigned} overlapping pixels reassigned" if reassigned else ""))
+    return new, report
+
+
+# ---------------------------------------------------------------------- the segmenters
+def _gt(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[MultiInstanceScene, dict[str, Any]]:
+    if not scene.has_masks:
+        raise ConfigError(f"segmenter=gt keeps the scene's masks, but {scene.source} has none; use "
+                          "segmenter=classical, segmenter=files or segmenter=sam3")
+    return scene, {"name": "gt", "instances": scene.J}
+
+
+def _files(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[MultiInstanceScene, dict[str, Any]]:
+    path = cfg.get("path")
+    if not path:
+        raise ConfigError("segmenter=files needs segmenter.path=FOLDER|labels.png|masks.json")
+    image_id = cfg.get("image_id")
+    visible, ids, names = read_mask_source(path, scene.height, scene.width,
+                                           None if image_id is None else int(image_id))
+    amodal = None
+    if cfg.get("amodal"):
+        amodal, amodal_ids, _ = read_mask_source(cfg["amodal"], scene.height, scene.width,
+                                                 None if image_id is None else int(image_id))
+        if len(amodal) != len(visible):
+            raise SceneError(f"segmenter.amodal holds {len(amodal)} masks for {len(visible)} visible ones")
+    return finish(scene, visible, amodal, ids, names, {"name": "files", "path": str(path)})
+
+
+def _classical(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[MultiInstanceScene, dict[str, Any]]:
+    result = segment_classical(scene.image, ClassicalOptions.from_config(cfg))
+    J = len(result.masks)
+    return finish(scene, result.masks, None, np.arange(J), [f"classical {j}" for j in range(J)],
+                  result.report)
+
+
+def _sam3(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[MultiInstanceScene, dict[str, Any]]:
+    from moomins.init.sam3 import run_sam3
+
+    masks, scores = run_sam3(scene.image, str(cfg.get("prompt") or ""), cfg.get("checkpoint"),
+                             str(cfg.get("device", "auto")), float(cfg.get("confidence", 0.5)))
+    order = np.argsort(-scores, kind="stable")
+    masks, scores = masks[order], scores[order]
+    min_area = int(cfg.get("min_pixels", 20))
+    small = masks.reshape(len(masks), -1).sum(axis=1) < min_area
+    report = {"name": "sam3", "prompt": cfg.get("prompt"), "detections": int(len(masks)),
+              "fragments": [{"area": int(m.sum())} for m in masks[small]]}
+    masks, scores = masks[~small], scores[~small]
+    return finish(scene, masks, None, np.arange(len(masks)), [f"sam3 {j}" for j in range(len(masks))],
+                  report, priority=scores)
+
+
+_IMPLEMENTATIONS = {"gt": _gt, "files": _files, "classical": _classical, "sam3": _sam3}
+
+
+def segment(scene: MultiInstanceScene, cfg: Mapping[str, Any] | Any) -> tuple[MultiInstanceScene, dict[str, Any]]:
+    """Run the segmenter ``cfg.name`` on ``scene``: (scene with masks, report)."""
+    cfg = _cfg(cfg)
+    name = str(cfg.get("name", "gt"))
+    if name in _IMPLEMENTATIONS:
+        return _IMPLEMENTATIONS[name](scene, cfg)
+    segmenter = SEGMENTERS.get(name)  # a plug-in: its report is what it put into notes
+    out = segmenter(scene, cfg)
+    return out, {"name": name, "instances": out.J}
+
+
+def _register(name: str) -> None:
+    def segmenter(scene: MultiInstanceScene, cfg: Mapping[str, Any] | Any) -> MultiInstanceScene:
+        return _IMPLEMENTATIONS[name](scene, _cfg(cfg))[0]
+
+    segmenter.__name__ = f"segment_{name}"
+    segmenter.__doc__ = f"segmenter={name} (see moomins.init.segmentation)."
+    SEGMENTERS.add(name, segmenter)
+
+
+for _name in _IMPLEMENTATIONS:
+    _register(_name)

@@ -123,11 +123,10 @@ def write_model(models_dir: Path, model: ObjectModel) -> Path | None:
         "min_x": float(lo[0]), "min_y": float(lo[1]), "min_z": float(lo[2]),
         "size_x": float(hi[0] - lo[0]), "size_y": float(hi[1] - lo[1]), "size_z": float(hi[2] - lo[2]),
     }
-    # Textures break the die's and the box's geometric symmetries: BOP then lists none.
-    if model.symmetries_discrete:
-        info["symmetries_discrete"] = [(np.round(T, 12) + 0.0).ravel().tolist() for T in model.symmetries_discrete]
-    if model.symmetries_continuous:
-        info["symmetries_continuous"] = model.symmetries_continuous
+    # Written even when empty: the textures break the die's and the box's geometric
+    # symmetries, and the nut's hexagon breaks the bore's continuous one.
+    info["symmetries_discrete"] = [(np.round(T, 12) + 0.0).ravel().tolist() for T in model.symmetries_discrete]
+    info["symmetries_continuous"] = list(model.symmetries_continuous)
     _dump(models_dir / "models_info.json", {str(OBJ_ID): info})
     return tex_path
 

@@ -60,7 +60,7 @@ def generate_scene(object: str = "die", instances: int = 0, width: int = 640, he
     K = layout.intrinsics(opts.width, opts.height, opts.focal)
     floor = layout.floor_frame(opts.distance, opts.tilt)
     poses = _poses(opts, model, K, floor, rng)
-    lo, hi = layout._sample_region(K, opts.width, opts.height, floor)
+    lo, hi = layout.floor_region(K, opts.width, opts.height, floor)
     geom = render.scene_geometry(model, poses, floor, floor_half=3.0 * float(np.abs(np.r_[lo, hi]).max()))
 
     with bop_writer.staging(opts.out, opts.overwrite) as tmp:

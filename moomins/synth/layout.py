@@ -127,7 +127,8 @@ def _project(K: np.ndarray, p: np.ndarray) -> np.ndarray:
     return q[:, :2] / q[:, 2:3]
 
 
-def _sample_region(K: np.ndarray, width: int, height: int, floor: Floor) -> tuple[np.ndarray, np.ndarray]:
+def floor_region(K: np.ndarray, width: int, height: int, floor: Floor) -> tuple[np.ndarray, np.ndarray]:
+    """Floor-frame box (lo (2,), hi (2,), mm) containing the floor seen by the image."""
     corners = np.array([[0, 0], [width - 1, 0], [width - 1, height - 1], [0, height - 1]], float)
     xy = floor.ray_hits(K, corners)
     return xy.min(0), xy.max(0)
@@ -137,7 +138,7 @@ def place_resting(model: ObjectModel, n: int, K: np.ndarray, width: int, height:
                   rng: np.random.Generator, gap_px: float, margin_px: float,
                   max_tries: int = 4000) -> list[tuple[np.ndarray, np.ndarray]]:
     """``n`` poses T_c_o (R (3,3), t (3,) mm) resting on the floor, disjoint in the image."""
-    lo, hi = _sample_region(K, width, height, floor)
+    lo, hi = floor_region(K, width, height, floor)
     lift = 1e-3 * model.radius  # keeps the resting face off the floor plane (no coplanar faces)
     # Random sequential packing jams near half the area: fail at once rather than after
     # thousands of rejections when the instances clearly cannot fit.
@@ -206,8 +207,8 @@ def convex_hull(model: ObjectModel) -> _Hull:
     normals = _unique_dirs(hull.equations[:, :3])
     tri = model.vertices[hull.simplices]
     e = np.concatenate([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]])
-    # Only the true hull edges matter: edges inside a flat facet are harmless extra axes but
-    # drop them by keeping edges whose direction is perpendicular to two distinct normals.
+    # Triangulation diagonals inside flat facets add axes that are not needed; extra axes
+    # never make the test wrong (any axis that separates, separates), only a little slower.
     edges = _unique_dirs(e[np.linalg.norm(e, axis=1) > 1e-9])
     return _Hull(pts, normals, edges)
 

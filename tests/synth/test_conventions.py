@@ -78,10 +78,8 @@ def test_model_and_models_info(small_scenes, name: str) -> None:
     assert mi["size_x"] == pytest.approx(np.ptp(v[:, 0]), rel=1e-5)
     assert mi["min_z"] == pytest.approx(v[:, 2].min(), abs=1e-4)
     assert 35 < d < 80  # mm
-    if name == "metal":
-        assert len(mi["symmetries_discrete"]) == 11
-    else:
-        assert "symmetries_discrete" not in mi and "symmetries_continuous" not in mi
+    assert mi["symmetries_continuous"] == []
+    assert len(mi["symmetries_discrete"]) == (11 if name == "metal" else 0)
     if name in ("die", "box"):
         header = (s.path / "models" / "obj_000001.ply").read_bytes()[:2000]
         assert b"comment TextureFile obj_000001.png" in header

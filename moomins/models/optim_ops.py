@@ -1,0 +1,185 @@
+"""Parameter surgery on the canonical surfels that keeps the Adam state aligned row by row.
+
+Density control changes the number of surfels N between optimiser steps. Every surfel
+parameter (``means``, ``quats``, ``log_scales``, ``opacity_logits``, ``albedo``,
+``roughness_logits``) lives in its own, equally named parameter group of the one Adam of the
+system (``MooMInsSystem.parameter_groups``), and Adam keeps per-row moments (``exp_avg``,
+``exp_avg_sq``, and ``max_exp_avg_sq`` with amsgrad) beside each parameter. The four ops here
+are the only code that changes N or touches those moments; all of them go through
+:func:`_apply`, which for EVERY surfel parameter
+
+1. builds the new tensor (rows kept, rows appended),
+2. builds the new moments the same way: kept rows keep their moments, removed rows are dropped,
+   appended rows start at ZERO (3DGS's choice in ``cat_tensors_to_optimizer``: a new surfel has
+   no history, and copying the parent's moments would push both copies the same way),
+3. swaps the new ``nn.Parameter`` into ``surfels.params`` and into its parameter group and moves
+   the state to the new parameter object (Adam keys its state by parameter object).
+
+Adam's ``step`` is one scalar per parameter (not per row) and is kept: 3DGS does the same, the
+bias correction then treats the new rows as mature (their first updates are small because their
+moments are zero).
+
+Ops (gsplat's ``strategy/ops.py`` split, written from the 3DGS/2DGS definitions):
+    :func:`duplicate` (clone), :func:`split`, :func:`remove`, :func:`reset_opacity`.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+from moomins.models.surfels import PARAMETER_NAMES, CanonicalSurfels
+from moomins.rasterizers.projection import quaternion_to_matrix
+
+# Split children: 2DGS / 3DGS sample N = 2 children and divide the scales by 0.8 N = 1.6.
+SPLIT_CHILDREN = 2
+SPLIT_SCALE_DIVISOR = 1.6
+
+
+def surfel_group(optimizer: torch.optim.Optimizer, name: str) -> dict:
+    """The parameter group named ``name`` (one parameter, the surfel tensor of that name)."""
+    for group in optimizer.param_groups:
+        if group.get("name") == name:
+            if len(group["params"]) != 1:
+                raise ValueError(f"surfel group {name!r} must hold exactly one parameter, holds {len(group['params'])}")
+            return group
+    raise KeyError(f"optimizer has no parameter group named {name!r}; groups: "
+                   f"{[g.get('name') for g in optimizer.param_groups]}")
+
+
+def _apply(
+    surfels: CanonicalSurfels,
+    optimizer: Optional[torch.optim.Optimizer],
+    keep: Tensor,
+    appended: Optional[dict[str, Tensor]] = None,
+) -> None:
+    """Keep the rows where ``keep`` (N,) bool is True, then append ``appended`` rows (all names).
+
+    The result for every parameter is ``cat([param[keep], appended[name]])``, for every per-row
+    state tensor ``cat([state[keep], zeros])``. ``optimizer`` may be None (no state to keep).
+    """
+    n = surfels.n
+    keep = keep.to(device=surfels.params["means"].device, dtype=torch.bool)
+    if tuple(keep.shape) != (n,):
+        raise ValueError(f"keep must have shape ({n},), got {tuple(keep.shape)}")
+    n_new = 0 if appended is None else int(next(iter(appended.values())).shape[0])
+    if appended is not None:
+        if set(appended) != set(PARAMETER_NAMES):
+            raise ValueError(f"appended rows need all of {PARAMETER_NAMES}, got {sorted(appended)}")
+        for name, rows in appended.items():
+            expected = (n_new,) + tuple(surfels.params[name].shape[1:])
+            if tuple(rows.shape) != expected:
+                raise ValueError(f"appended {name} must have shape {expected}, got {tuple(rows.shape)}")
+
+    def rows(old: Tensor, new_rows: Optional[Tensor]) -> Tensor:
+        kept = old[keep]
+        if n_new == 0:
+            return kept.clone()
+        return torch.cat([kept, new_rows.to(dtype=old.dtype, device=old.device)], dim=0)
+
+    old_params = {name: surfels.params[name] for name in PARAMETER_NAMES}
+    surfels.replace({
+        name: rows(old_params[name].detach(), None if appended is None else appended[name].detach())
+        for name in PARAMETER_NAMES
+    })
+    if optimizer is None:
+        return
+    for name in PARAMETER_NAMES:
+        old, new = old_params[name], surfels.params[name]
+        group = surfel_group(optimizer, name)
+        if group["params"][0] is not old:
+            raise ValueError(f"optimizer group {name!r} does not hold surfels.params[{name!r}]: "
+                             "was the surfel tensor replaced outside moomins.models.optim_ops?")
+        group["params"][0] = new
+        state = optimizer.state.pop(old, None)
+        if state is None:
+            continue  # no step taken yet: nothing to align
+        moved = {}
+        for key, value in state.items():
+            if torch.is_tensor(value) and value.dim() > 0 and value.shape[0] == n and value.shape == old.shape:
+                moved[key] = rows(value, torch.zeros((n_new,) + tuple(value.shape[1:]),
+                                                     dtype=value.dtype, device=value.device))
+            else:
+                moved[key] = value  # Adam's scalar step (and any other non-row entry) is kept
+        optimizer.state[new] = moved
+
+
+def duplicate(surfels: CanonicalSurfels, optimizer: Optional[torch.optim.Optimizer], mask: Tensor) -> None:
+    """Clone the surfels where ``mask`` (N,) is True: exact copies appended at the end (3DGS clone).
+
+    The copy sits on its original; the two separate as their gradients differ (the copies get zero
+    Adam moments, the originals keep theirs).
+    """
+    mask = mask.bool()
+    copies = {name: surfels.params[name].detach()[mask] for name in PARAMETER_NAMES}
+    _apply(surfels, optimizer, torch.ones_like(mask), copies)
+
+
+def split(
+    surfels: CanonicalSurfels,
+    optimizer: Optional[torch.optim.Optimizer],
+    mask: Tensor,
+    generator: Optional[torch.Generator] = None,
+    children: int = SPLIT_CHILDREN,
+    scale_divisor: float = SPLIT_SCALE_DIVISOR,
+) -> None:
+    """Split the surfels where ``mask`` is True into ``children`` smaller ones; the originals go.
+
+    2DGS's rule (3DGS with a flat third axis): child centres are drawn from the surfel itself,
+    p + R (s_u e_u, s_v e_v, 0)^T with e ~ N(0, 1), i.e. in its tangent plane with zero spread along
+    the normal; scales are divided by 1.6; rotation, opacity, albedo and roughness are copied.
+    Children are appended at the end (in the order child 0 of every split surfel, then child 1, …).
+    """
+    mask = mask.bool()
+    p = {name: surfels.params[name].detach()[mask] for name in PARAMETER_NAMES}
+    k = int(mask.sum())
+    scales = torch.exp(p["log_scales"])  # (k,2)
+    tangents = quaternion_to_matrix(p["quats"])[..., :2]  # (k,3,2): t_u, t_v
+    noise = torch.randn((children, k, 2), generator=generator, dtype=scales.dtype).to(scales.device)
+    offsets = torch.einsum("kab,ckb->cka", tangents, noise * scales[None])  # (children,k,3)
+    new = {name: p[name].repeat((children,) + (1,) * (p[name].dim() - 1)) for name in PARAMETER_NAMES}
+    new["means"] = (p["means"][None] + offsets).reshape(children * k, 3)
+    new["log_scales"] = (p["log_scales"] - torch.log(torch.tensor(float(scale_divisor)))).repeat(children, 1)
+    _apply(surfels, optimizer, ~mask, new)
+
+
+def remove(surfels: CanonicalSurfels, optimizer: Optional[torch.optim.Optimizer], mask: Tensor) -> None:
+    """Delete the surfels where ``mask`` is True (their rows of every parameter and moment)."""
+    _apply(surfels, optimizer, ~mask.bool())
+
+
+def reset_opacity(surfels: CanonicalSurfels, optimizer: Optional[torch.optim.Optimizer], value: float = 0.01) -> None:
+    """Clamp every opacity to at most ``value`` and zero the opacity group's Adam moments (3DGS).
+
+    N does not change. The moments are zeroed because they were accumulated for the old, larger
+    opacities; 3DGS's ``reset_opacity`` replaces them by zeros too.
+    """
+    logits = surfels.params["opacity_logits"]
+    ceiling = float(torch.logit(torch.tensor(float(value))))
+    with torch.no_grad():
+        logits.clamp_(max=ceiling)
+    if optimizer is None:
+        return
+    state = optimizer.state.get(logits)
+    if state:
+        for key, entry in state.items():
+            if torch.is_tensor(entry) and entry.shape == logits.shape:
+                entry.zero_()
+
+
+def check_aligned(surfels: CanonicalSurfels, optimizer: torch.optim.Optimizer) -> None:
+    """Raise if any surfel group does not hold its parameter or a moment's shape differs from it."""
+    for name in PARAMETER_NAMES:
+        param = surfels.params[name]
+        group = surfel_group(optimizer, name)
+        if group["params"][0] is not param:
+            raise AssertionError(f"group {name!r} does not hold surfels.params[{name!r}]")
+        for key, entry in optimizer.state.get(param, {}).items():
+            if torch.is_tensor(entry) and entry.dim() > 0 and entry.shape != param.shape:
+                raise AssertionError(f"state {name}.{key} has shape {tuple(entry.shape)}, param {tuple(param.shape)}")
+
+
+__all__ = ["duplicate", "split", "remove", "reset_opacity", "check_aligned", "surfel_group",
+           "SPLIT_CHILDREN", "SPLIT_SCALE_DIVISOR"]

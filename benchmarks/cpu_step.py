@@ -1,0 +1,136 @@
+"""Seconds per forward + backward of the ``cpu`` rasterizer (and optionally ``torch``) on the issue's
+multi-instance scenes: J instances x N surfels of one canonical object (a sphere's surface) at a
+grid of poses filling the image, features of width D.
+
+    python benchmarks/cpu_step.py                       # the two target scenes, cpu only
+    python benchmarks/cpu_step.py --backends cpu,torch  # with the torch backend in the same run
+    python benchmarks/cpu_step.py --scenes 40x2000@320x240 --threads 1,2 --repeats 7
+
+Prints a Markdown table: median milliseconds of the projection (torch), the compositing forward,
+the compositing backward and the total, plus the pixel-surfel pairs evaluated per frame.
+Never part of the test pass.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from moomins.registry import RASTERIZERS  # noqa: E402
+
+
+def multi_instance_scene(instances: int, surfels: int, width: int, height: int, channels: int = 3,
+                         seed: int = 0) -> dict:
+    """J copies of one spherical surfel object at random rotations on a grid in front of the camera."""
+    gen = torch.Generator().manual_seed(seed)
+    # Canonical object: N surfels on a unit sphere (Fibonacci lattice), tangent to it, sized to cover it.
+    k = torch.arange(surfels, dtype=torch.float64) + 0.5
+    phi = torch.acos(1 - 2 * k / surfels)
+    theta = math.pi * (1 + 5**0.5) * k
+    normal = torch.stack([torch.cos(theta) * torch.sin(phi), torch.sin(theta) * torch.sin(phi), torch.cos(phi)], -1)
+    radius = 1.0
+    spacing = radius * math.sqrt(4 * math.pi / surfels)
+    scale = torch.full((surfels, 2), 0.6 * spacing, dtype=torch.float64)
+    scale = scale * (0.8 + 0.4 * torch.rand(surfels, 2, generator=gen, dtype=torch.float64))
+    # Rotation whose third column is the normal.
+    helper = torch.where(normal[:, 2:3].abs() < 0.9, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64),
+                         torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+    t_u = torch.nn.functional.normalize(torch.linalg.cross(helper, normal), dim=-1)
+    t_v = torch.linalg.cross(normal, t_u)
+    rot_obj = torch.stack([t_u, t_v, normal], dim=-1)
+    opac = 0.5 + 0.45 * torch.rand(surfels, generator=gen, dtype=torch.float64)
+    feats = torch.rand(surfels, channels, generator=gen, dtype=torch.float64)
+
+    cols = math.ceil(math.sqrt(instances * width / height))
+    rows = math.ceil(instances / cols)
+    focal = 1.1 * width
+    depth = 2.2 * radius * cols * focal / width  # instances just touch across the image
+    means, rots = [], []
+    for j in range(instances):
+        r, c = divmod(j, cols)
+        cx = ((c + 0.5) / cols - 0.5) * width / focal * depth
+        cy = ((r + 0.5) / rows - 0.5) * height / focal * depth
+        q = torch.randn(4, generator=gen, dtype=torch.float64)
+        q = q / q.norm()
+        w, x, y, z = q
+        R = torch.tensor([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                          [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                          [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]], dtype=torch.float64)
+        t = torch.tensor([cx, cy, depth + 0.3 * radius * float(torch.randn(1, generator=gen))], dtype=torch.float64)
+        means.append(normal * radius @ R.T + t)
+        rots.append(R @ rot_obj)
+    means = torch.cat(means)
+    rots = torch.cat(rots)
+    quats = _matrix_to_quaternion(rots)
+    K = torch.tensor([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]], dtype=torch.float64)
+    f32 = torch.float32
+    return dict(means=means.to(f32), quats=quats.to(f32), scales=scale.repeat(instances, 1).to(f32),
+                opacities=opac.repeat(instances).to(f32), features=feats.repeat(instances, 1).to(f32),
+                K=K.to(f32), width=width, height=height, background=torch.rand(channels, generator=gen).to(f32),
+                near=0.05 * depth, far=100.0 * depth)
+
+
+def _matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
+    w = torch.sqrt((1 + R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]).clamp_min(1e-12)) / 2
+    x = (R[:, 2, 1] - R[:, 1, 2]) / (4 * w)
+    y = (R[:, 0, 2] - R[:, 2, 0]) / (4 * w)
+    z = (R[:, 1, 0] - R[:, 0, 1]) / (4 * w)
+    q = torch.stack([w, x, y, z], -1)
+    return q / q.norm(dim=-1, keepdim=True)
+
+
+def time_step(rasterize, scene: dict, repeats: int) -> tuple[float, int]:
+    """Median seconds of forward + backward (loss = weighted sum of every output) and n_pairs."""
+    leaves = {k: scene[k].clone().requires_grad_(True) for k in ("means", "quats", "scales", "opacities", "features")}
+    samples, pairs = [], 0
+    for _ in range(repeats + 1):
+        for t in leaves.values():
+            t.grad = None
+        start = time.perf_counter()
+        out = rasterize(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"], leaves["features"],
+                        scene["K"], scene["width"], scene["height"], background=scene["background"],
+                        near=scene["near"], far=scene["far"])
+        loss = (out.features.sum() + out.alpha.sum() + out.normal.sum() + out.depth.sum()
+                + out.median_depth.sum() + out.distortion.sum())
+        loss.backward()
+        samples.append(time.perf_counter() - start)
+        pairs = int(out.meta.get("n_pairs", 0))
+    return statistics.median(samples[1:]), pairs
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--backends", default="cpu")
+    parser.add_argument("--scenes", default="40x2000@320x240,61x3000@640x480")
+    parser.add_argument("--threads", default=str(min(2, os.cpu_count() or 1)))
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--channels", type=int, default=3)
+    args = parser.parse_args()
+    print(f"load average at start: {os.getloadavg()[0]:.2f}")
+    print("| scene | backend | threads | pairs/frame | fwd+bwd ms |")
+    print("| --- | --- | --- | --- | --- |")
+    for spec in args.scenes.split(","):
+        counts, size = spec.split("@")
+        J, N = map(int, counts.split("x"))
+        W, H = map(int, size.split("x"))
+        scene = multi_instance_scene(J, N, W, H, args.channels)
+        for threads in map(int, args.threads.split(",")):
+            torch.set_num_threads(threads)
+            for name in args.backends.split(","):
+                seconds, pairs = time_step(RASTERIZERS.get(name), scene, 1 if name == "torch" else args.repeats)
+                print(f"| {J}x{N} @ {W}x{H} | {name} | {threads} | {pairs / 1e6:.1f} M | {seconds * 1e3:.1f} |",
+                      flush=True)
+    print(f"load average at end: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()

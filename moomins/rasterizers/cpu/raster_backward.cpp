@@ -1,0 +1,324 @@
+// Backward compositing: every tile back to front from its last contributing pair, recovering the
+// incoming transmittance of each pair from the stored final one (T_k = T_{k+1} / (1 - alpha_k)).
+//
+// With g_k = dL/dw_k (all outputs folded in), the chain through the transmittances is
+//   dL/dalpha_k = T_k g_k - (sum_{l>k} g_l w_l + T_final dL/dT_final) / (1 - alpha_k),
+// so one running suffix sum S per pixel suffices. Gradients are summed per (surfel, tile) entry
+// in a fixed order and then per surfel over its entries in tile order: no atomics, and the result
+// is bit-identical for any number of threads.
+#include "raster_plan.h"
+
+#include <algorithm>
+#include <memory>
+#include <vector>
+
+using namespace mr;
+
+namespace {
+
+struct BwdArgs {
+  Frame f;
+  const float* packed;
+  const int32_t* boxes;
+  const int64_t* tile_offsets;
+  const int32_t* tile_list;
+  const int64_t* entry_base;
+  const float* background;
+  const float* state_f;
+  const int32_t* state_i;
+  const float *g_features, *g_alpha, *g_normal, *g_depth, *g_median, *g_distortion;
+  float* partials;     // entries x grad_stride(D)
+  float* tile_bg;      // tiles x D
+};
+
+// Scratch planes of one tile.
+enum : int {
+  B_T, B_S, B_A, B_DEPTH, B_B1, B_B2, B_GAL, B_GDA, B_GMED, B_GDIST, B_GN0, B_GN1, B_GN2, B_GF
+};
+
+template <int DT>
+void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch, float* acc) {
+  const Frame& f = a.f;
+  const int D = DT > 0 ? DT : f.D;
+  const int stride = packed_stride(D), gstride = grad_stride(D);
+  const int tx = tile % f.tiles_x, ty = tile / f.tiles_x;
+  const int x0 = tx * TILE, y0 = ty * TILE;
+  const int ncols = std::min(TILE, f.width - x0), nrows = std::min(TILE, f.height - y0);
+  const float near_plane = f.near_plane, m_coef = f.m_coef;
+
+  float* plane[B_GF];
+  for (int k = 0; k < B_GF; ++k) plane[k] = scratch + k * TILE_PIX;
+  float* gfeat = scratch + B_GF * TILE_PIX;
+  int32_t* last = iscratch;
+  int32_t* medi = iscratch + TILE_PIX;
+  for (int k = 0; k < B_GF + D; ++k) std::fill(scratch + k * TILE_PIX, scratch + (k + 1) * TILE_PIX, 0.0f);
+  std::fill(last, last + 2 * TILE_PIX, -1);
+
+  float* bg_part = a.tile_bg + (int64_t)tile * D;
+  for (int d = 0; d < D; ++d) bg_part[d] = 0.0f;
+  int row_last[TILE];
+  int tile_last = -1;
+  for (int r = 0; r < TILE; ++r) {
+    row_last[r] = -1;
+    if (r >= nrows) continue;
+    for (int l = 0; l < ncols; ++l) {
+      const int q = r * TILE + l;
+      const int64_t pix = (int64_t)(y0 + r) * f.width + (x0 + l);
+      const float* sf = a.state_f + SF_COUNT * pix;
+      const int32_t* si = a.state_i + SI_COUNT * pix;
+      const float T = sf[SF_T], acc_a = sf[SF_ALPHA];
+      plane[B_T][q] = T;
+      plane[B_A][q] = acc_a;
+      plane[B_DEPTH][q] = sf[SF_DEPTH];
+      plane[B_B1][q] = sf[SF_B1];
+      plane[B_B2][q] = sf[SF_B2];
+      last[q] = si[SI_LAST];
+      medi[q] = si[SI_MEDIAN];
+      plane[B_GAL][q] = a.g_alpha[pix];
+      // depth = Z / A: dL/dw_k gets (gD / A)(z_k - depth) and dL/dz_k gets w_k gD / A.
+      plane[B_GDA][q] = acc_a > 0.0f ? a.g_depth[pix] / acc_a : 0.0f;
+      plane[B_GMED][q] = a.g_median[pix];
+      plane[B_GDIST][q] = a.g_distortion[pix];
+      plane[B_GN0][q] = a.g_normal[3 * pix + 0];
+      plane[B_GN1][q] = a.g_normal[3 * pix + 1];
+      plane[B_GN2][q] = a.g_normal[3 * pix + 2];
+      float s0 = 0.0f;
+      for (int d = 0; d < D; ++d) {
+        const float g = a.g_features[pix * D + d];
+        gfeat[d * TILE_PIX + q] = g;
+        s0 += g * a.background[d];
+        bg_part[d] += T * g;
+      }
+      plane[B_S][q] = T * s0;  // T_final dL/dT_final, the background's share of the suffix
+      row_last[r] = std::max(row_last[r], (int)last[q]);
+    }
+    tile_last = std::max(tile_last, row_last[r]);
+  }
+
+  const int64_t begin = a.tile_offsets[tile], end = a.tile_offsets[tile + 1];
+  // Entries behind every pixel's last contributor get zero partials.
+  for (int64_t jj = begin + tile_last + 1; jj < end; ++jj) {
+    const int32_t s = a.tile_list[jj];
+    const int32_t* box = a.boxes + 4 * (int64_t)s;
+    const int64_t e = entry_index(a.entry_base, box, s, tx, ty);
+    std::fill(a.partials + e * gstride, a.partials + (e + 1) * gstride, 0.0f);
+  }
+
+  for (int32_t j = tile_last; j >= 0; --j) {
+    const int32_t s = a.tile_list[begin + j];
+    const float* MR_RESTRICT ps = a.packed + (int64_t)s * stride;
+    const int32_t* box = a.boxes + 4 * (int64_t)s;
+    const int64_t e = entry_index(a.entry_base, box, s, tx, ty);
+    std::fill(acc, acc + gstride * TILE, 0.0f);
+    const int r_lo = std::max(box[1], y0) - y0, r_hi = std::min(box[3], y0 + nrows) - y0;
+    const float n0 = ps[P_N], n1 = ps[P_N + 1], n2 = ps[P_N + 2];
+    const float tw0 = ps[P_TW], tw1 = ps[P_TW + 1];
+    const float* MR_RESTRICT fs = ps + P_F;
+    const SurfConst sc = surf_const(ps);
+    for (int r = r_lo; r < r_hi; ++r) {
+      if (row_last[r] < j) continue;
+      const float y = (float)(y0 + r);
+      const RowConst rc = row_const(ps, y);
+      if (!row_may_hit(sc, rc, (float)x0)) continue;
+      const float dy = rc.dy;
+      const int o = r * TILE;
+      float* MR_RESTRICT T = plane[B_T] + o;
+      float* MR_RESTRICT S = plane[B_S] + o;
+      const float* MR_RESTRICT acc_a = plane[B_A] + o;
+      const float* MR_RESTRICT depth = plane[B_DEPTH] + o;
+      const float* MR_RESTRICT b1 = plane[B_B1] + o;
+      const float* MR_RESTRICT b2 = plane[B_B2] + o;
+      const float* MR_RESTRICT gal = plane[B_GAL] + o;
+      const float* MR_RESTRICT gda = plane[B_GDA] + o;
+      const float* MR_RESTRICT gmed = plane[B_GMED] + o;
+      const float* MR_RESTRICT gdist = plane[B_GDIST] + o;
+      const float* MR_RESTRICT gn0 = plane[B_GN0] + o;
+      const float* MR_RESTRICT gn1 = plane[B_GN1] + o;
+      const float* MR_RESTRICT gn2 = plane[B_GN2] + o;
+      const float* MR_RESTRICT gf = gfeat + o;
+      const int32_t* MR_RESTRICT last_r = last + o;
+      const int32_t* MR_RESTRICT medi_r = medi + o;
+#pragma omp simd
+      for (int l = 0; l < TILE; ++l) {
+        const float x = (float)(x0 + l);
+        const Pair p = eval_pair(sc, rc, x, near_plane);
+        const bool c = p.hit & (j <= last_r[l]);
+        const float inv_one_m = 1.0f / (1.0f - p.alpha);
+        const float Tk = T[l] * inv_one_m;
+        const float w = c ? p.alpha * Tk : 0.0f;
+        const float m = m_coef * (1.0f - near_plane * p.inv_z);
+        float g = gal[l] + n0 * gn0[l] + n1 * gn1[l] + n2 * gn2[l] + gda[l] * (p.z - depth[l]) +
+                  gdist[l] * (m * m * acc_a[l] - 2.0f * m * b1[l] + b2[l]);
+        for (int d = 0; d < D; ++d) g += fs[d] * gf[d * TILE_PIX + l];
+        const float dalpha = Tk * g - S[l] * inv_one_m;
+        S[l] = c ? S[l] + g * w : S[l];
+        T[l] = c ? Tk : T[l];
+        // Distortion: dD/dm_k = 2 w_k (m_k A - B1); dm/dz = m_coef near / z^2.
+        const float dmdz = m_coef * near_plane * p.inv_z * p.inv_z;
+        float dz = w * gda[l] + gdist[l] * 2.0f * w * (m * acc_a[l] - b1[l]) * dmdz;
+        dz += (c & (medi_r[l] == j)) ? gmed[l] : 0.0f;
+        dz = c ? dz : 0.0f;
+        // alpha = min(0.99, o G): no gradient where the clamp holds.
+        const bool open = c & p.open;
+        const float da = open ? dalpha : 0.0f;
+        const float drho = -0.5f * da * p.alpha;  // d(o exp(-rho/2))/drho = -alpha/2
+        // 3D branch: rho = u^2 + v^2, z = u T_w.x + v T_w.y + T_w.z, (u, v) = (q_x, q_y) / q_z.
+        const float gu = p.use3 ? 2.0f * drho * p.u + dz * tw0 : 0.0f;
+        const float gv = p.use3 ? 2.0f * drho * p.v + dz * tw1 : 0.0f;
+        const float dqx = gu * p.inv_qz, dqy = gv * p.inv_qz;
+        const float dqz = -(gu * p.u + gv * p.v) * p.inv_qz;
+        // Low-pass branch: rho = 2 |(x, y) - c|^2, z = T_w.z.
+        const float drho2 = p.use3 ? 0.0f : drho;
+        float* MR_RESTRICT ac = acc + l;
+        ac[(G_A + 0) * TILE] += p.dx * dqx;
+        ac[(G_A + 1) * TILE] += p.dx * dqy;
+        ac[(G_A + 2) * TILE] += p.dx * dqz;
+        ac[(G_B + 0) * TILE] += dy * dqx;
+        ac[(G_B + 1) * TILE] += dy * dqy;
+        ac[(G_B + 2) * TILE] += dy * dqz;
+        ac[(G_C + 0) * TILE] += dqx;
+        ac[(G_C + 1) * TILE] += dqy;
+        ac[(G_C + 2) * TILE] += dqz;
+        ac[(G_TW + 0) * TILE] += p.use3 ? dz * p.u : 0.0f;
+        ac[(G_TW + 1) * TILE] += p.use3 ? dz * p.v : 0.0f;
+        ac[(G_TW + 2) * TILE] += dz;
+        ac[G_CX * TILE] += -2.0f * LOWPASS * drho2 * p.dx;
+        ac[G_CY * TILE] += -2.0f * LOWPASS * drho2 * dy;
+        ac[G_O * TILE] += da * p.gauss;
+        ac[(G_N + 0) * TILE] += w * gn0[l];
+        ac[(G_N + 1) * TILE] += w * gn1[l];
+        ac[(G_N + 2) * TILE] += w * gn2[l];
+        for (int d = 0; d < D; ++d) ac[(G_F + d) * TILE] += w * gf[d * TILE_PIX + l];
+      }
+    }
+    float* out = a.partials + e * gstride;
+    for (int k = 0; k < gstride; ++k) {
+      float sum = 0.0f;
+      for (int l = 0; l < TILE; ++l) sum += acc[k * TILE + l];
+      out[k] = sum;
+    }
+  }
+}
+
+using TileFn = void (*)(const BwdArgs&, int, float*, int32_t*, float*);
+
+TileFn pick(int D) {
+  switch (D) {
+    case 1: return backward_tile<1>;
+    case 2: return backward_tile<2>;
+    case 3: return backward_tile<3>;
+    case 4: return backward_tile<4>;
+    case 5: return backward_tile<5>;
+    case 6: return backward_tile<6>;
+    case 7: return backward_tile<7>;
+    case 8: return backward_tile<8>;
+    default: return backward_tile<0>;
+  }
+}
+
+MR_INLINE void cross_add(const double* a, const double* b, double* out) {
+  out[0] += a[1] * b[2] - a[2] * b[1];
+  out[1] += a[2] * b[0] - a[0] * b[2];
+  out[2] += a[0] * b[1] - a[1] * b[0];
+}
+
+}  // namespace
+
+namespace mr {
+
+void composite_backward(const Plan& plan, const OutputGrads& go, const InputGrads& gi) {
+  const int D = plan.f.D;
+  const int64_t n = plan.n;
+  const int tiles = plan.f.tiles_x * plan.f.tiles_y;
+  const int gstride = grad_stride(D), stride = packed_stride(D);
+  // Not zero-initialised: every entry's partial is written by its tile (13 MB of memset saved).
+  std::unique_ptr<float[]> partials(new float[(size_t)plan.entry_offsets[plan.M] * gstride]);
+  std::vector<float> tile_bg((size_t)tiles * D);
+  BwdArgs a;
+  a.f = plan.f;
+  a.packed = plan.packed.data();
+  a.boxes = plan.boxes.data();
+  a.tile_offsets = plan.tile_offsets.data();
+  a.tile_list = plan.tile_list.data();
+  a.entry_base = plan.entry_base.data();
+  a.background = plan.background.data();
+  a.state_f = plan.state_f.data();
+  a.state_i = plan.state_i.data();
+  a.g_features = go.features;
+  a.g_alpha = go.alpha;
+  a.g_normal = go.normal;
+  a.g_depth = go.depth;
+  a.g_median = go.median;
+  a.g_distortion = go.distortion;
+  a.partials = partials.get();
+  a.tile_bg = tile_bg.data();
+  const TileFn fn = pick(D);
+  StageTimer timer;
+#pragma omp parallel num_threads(plan.nthreads)
+  {
+    std::vector<float> scratch((size_t)(B_GF + D) * TILE_PIX);
+    std::vector<int32_t> iscratch(2 * TILE_PIX);
+    std::vector<float> acc((size_t)gstride * TILE);
+    std::vector<float> g(gstride);
+#pragma omp for schedule(dynamic, 1)
+    for (int t = 0; t < tiles; ++t) fn(a, t, scratch.data(), iscratch.data(), acc.data());
+#pragma omp single
+    timer.lap("backward tiles");
+
+    // Per surfel: sum its entries in tile order, map dL/d(A, B, C) back to the rows of the ray
+    // transform (A = T_v x T_w, B = T_w x T_u, C = T_u x T_v; for L = g . (a x b),
+    // dL/da = b x g and dL/db = g x a), then through the projection.
+    // In index order (visible surfels only): the per-surfel inputs and outputs are read and
+    // written sequentially, only the partials are gathered.
+#pragma omp for schedule(static)
+    for (int64_t i = 0; i < plan.M; ++i) {
+      if (!plan.visible[i]) continue;
+      std::fill(g.begin(), g.end(), 0.0f);
+      for (int64_t e = plan.entry_offsets[i]; e < plan.entry_offsets[i + 1]; ++e) {
+        const float* pe = a.partials + e * gstride;
+        for (int k = 0; k < gstride; ++k) g[k] += pe[k];
+      }
+      // q = dx A + dy B + C with A = T_w x H_v, B = H_u x T_w, C = H_u x H_v,
+      // H_u = c_x T_w - T_u, H_v = c_y T_w - T_v (c a constant reference point): for
+      // L = g . (a x b), dL/da = b x g and dL/db = g x a. In double: the terms cancel.
+      const double k_scale = plan.kscale[i];
+      double GA[3], GB[3], GC[3], tw[3], hu[3], hv[3];
+      for (int c = 0; c < 3; ++c) {
+        GA[c] = k_scale * g[G_A + c];
+        GB[c] = k_scale * g[G_B + c];
+        GC[c] = k_scale * g[G_C + c];
+        tw[c] = plan.rt[9 * i + 6 + c];
+        hu[c] = plan.huv[6 * i + c];
+        hv[c] = plan.huv[6 * i + 3 + c];
+      }
+      double d_hu[3] = {0, 0, 0}, d_hv[3] = {0, 0, 0}, d_tw[3] = {0, 0, 0};
+      cross_add(tw, GB, d_hu);
+      cross_add(hv, GC, d_hu);
+      cross_add(GA, tw, d_hv);
+      cross_add(GC, hu, d_hv);
+      cross_add(hv, GA, d_tw);
+      cross_add(GB, hu, d_tw);
+      const double cx = plan.centers[2 * i], cy = plan.centers[2 * i + 1];  // = P_CX, P_CY
+      // Kept in double into the projection's backward, which cancels again (~x / (x - c_x)).
+      double g_rt[9];
+      for (int c = 0; c < 3; ++c) {
+        g_rt[c] = -d_hu[c];
+        g_rt[3 + c] = -d_hv[c];
+        g_rt[6 + c] = d_tw[c] + cx * d_hu[c] + cy * d_hv[c] + g[G_TW + c];
+      }
+      const double g_center[2] = {g[G_CX], g[G_CY]};
+      project_backward_one(plan, i, g_rt, g_center, &g[G_N], gi.means + 3 * i, gi.quats + 4 * i,
+                           gi.scales + 2 * i, gi.means2d + 2 * i);
+      gi.opacities[i] = g[G_O];
+      for (int d = 0; d < D; ++d) gi.features[(int64_t)D * i + d] = g[G_F + d];
+    }
+  }
+  timer.lap("backward per surfel");
+  for (int d = 0; d < D; ++d) {
+    float sum = 0.0f;
+    for (int t = 0; t < tiles; ++t) sum += tile_bg[(size_t)t * D + d];
+    gi.background[d] = sum;
+  }
+}
+
+}  // namespace mr

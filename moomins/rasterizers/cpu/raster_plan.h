@@ -1,0 +1,102 @@
+// The state of one rasterisation, shared by the projection, binning, forward and backward passes.
+//
+// Python holds a Plan through an opaque handle from mr_plan_create and frees it with
+// mr_plan_free; everything the backward pass needs lives here, so the C ABI stays small.
+#pragma once
+
+#include "raster_common.h"
+
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <vector>
+
+namespace mr {
+
+// Stage timing printed to stderr when MOOMINS_CPU_TIMING is set (development aid; wall clock).
+struct StageTimer {
+  bool on;
+  std::chrono::steady_clock::time_point last;
+  StageTimer() : on(std::getenv("MOOMINS_CPU_TIMING") != nullptr), last(std::chrono::steady_clock::now()) {}
+  void lap(const char* name) {
+    if (!on) return;
+    const auto now = std::chrono::steady_clock::now();
+    std::fprintf(stderr, "  [cpu raster] %-22s %8.2f ms\n", name, std::chrono::duration<double, std::milli>(now - last).count());
+    last = now;
+  }
+};
+
+struct Plan {
+  Frame f;
+  int64_t M = 0;  // surfels given
+  int64_t n = 0;  // visible surfels
+  int nthreads = 1;
+  double K[9];
+
+  // Inputs the backward pass needs (float32 copies, M rows).
+  std::vector<float> means, quats, scales;
+
+  // Projection (M rows), as moomins/rasterizers/projection.py defines it.
+  std::vector<float> rt;       // M x 9: rows T_u, T_v, T_w of K [s_u t_u, s_v t_v, p]
+  std::vector<float> centers;  // M x 2: projected centres, pixels
+  std::vector<float> ndc;      // M x 2: the same in NDC (the value of means2d)
+  std::vector<float> normals;  // M x 3: camera-facing unit normals
+  std::vector<float> facing;   // M: +1 or -1, the flip applied to t_u x t_v
+  std::vector<float> rho_cut;  // M: 2 ln(255 o)
+  std::vector<float> planes;   // M x 9: k A, k B, k C of the centre-relative expansion (raster_common.h)
+  std::vector<float> kscale;   // M: k
+  std::vector<float> huv;      // M x 6: H_u = c_x T_w - T_u, H_v = c_y T_w - T_v (c the float32 centre)
+  std::vector<int32_t> bboxes; // M x 4: footprint boxes x0, y0, x1, y1 (exclusive), clipped
+  std::vector<uint8_t> visible;
+
+  // Compositing order and bins (n visible surfels, index s in compositing order).
+  std::vector<int64_t> sel;             // n: original index of the s-th surfel
+  std::vector<int64_t> rank;            // M: s of a visible surfel i (undefined for the others)
+  std::vector<float> packed;            // n x packed_stride(D)
+  std::vector<int32_t> boxes;           // n x 4: bboxes of the s-th surfel (for locality)
+  // Entries (one surfel in one tile) are numbered by original index, surfel-major: surfel i owns
+  // [entry_offsets[i], entry_offsets[i+1]), one per tile of its box in row-major tile order.
+  // The backward pass sums each surfel's partials in that fixed order (thread-count independent)
+  // and, numbered by i, reads them sequentially alongside the other per-surfel arrays.
+  std::vector<int64_t> entry_offsets;   // M + 1
+  std::vector<int64_t> entry_base;      // n: entry_offsets[sel[s]]
+  std::vector<int64_t> tile_offsets;    // tiles + 1
+  std::vector<int32_t> tile_list;       // entries: s, per tile in compositing order
+
+  // Left by the forward pass.
+  std::vector<float> background;  // D
+  std::vector<float> state_f;     // pixels x SF_COUNT
+  std::vector<int32_t> state_i;   // pixels x SI_COUNT
+  int64_t n_pairs = 0;
+};
+
+// raster_project.cpp
+void project_all(Plan& plan, const float* opacities);
+void sort_visible(Plan& plan);
+// Gradients of one surfel's projection: from dL/d(rt, centres, normal) to dL/d(means, quats,
+// scales) and the means2d signal (the opacity gradient passes straight through).
+void project_backward_one(const Plan& plan, int64_t i, const double* g_rt, const double* g_center,
+                          const float* g_normal, float* g_means, float* g_quats, float* g_scales,
+                          float* g_means2d);
+
+// raster_prepare.cpp
+void pack_and_bin(Plan& plan, const float* opacities, const float* features);
+
+// raster_forward.cpp / raster_backward.cpp
+int64_t composite_forward(Plan& plan, float* out_features, float* out_alpha, float* out_normal,
+                          float* out_depth, float* out_median, float* out_distortion);
+struct OutputGrads {
+  const float *features, *alpha, *normal, *depth, *median, *distortion;
+};
+struct InputGrads {
+  float *means, *quats, *scales, *opacities, *features, *background, *means2d;
+};
+void composite_backward(const Plan& plan, const OutputGrads& go, const InputGrads& gi);
+
+// Surfel s's entry for tile (tx, ty), box its footprint box.
+MR_INLINE int64_t entry_index(const int64_t* entry_base, const int32_t* box, int64_t s, int tx, int ty) {
+  const int tx0 = box[0] / TILE, ty0 = box[1] / TILE, tx1 = (box[2] - 1) / TILE;
+  return entry_base[s] + (int64_t)(ty - ty0) * (tx1 - tx0 + 1) + (tx - tx0);
+}
+
+}  // namespace mr

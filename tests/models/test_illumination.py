@@ -20,6 +20,7 @@ from moomins.models.illumination.probes import wendland_weights
 from moomins.models.illumination.voronoi import (
     KAPPA_TABLE,
     build_site_lookup,
+    cell_of_direction,
     fibonacci_sphere,
     kappa_from_roughness,
     soft_voronoi_all_sites,
@@ -264,12 +265,17 @@ def test_reset_positions_fills_the_box_reproducibly() -> None:
 
 def test_lookup_refresh_rebuilds_only_moved_probes_and_every_n_calls() -> None:
     near = NearField(num_probes=4, num_sites=256, lookup_resolution=8, refresh_every=3)
+
+    def fresh() -> torch.Tensor:  # the table from scratch, as indices into the flattened V * K sites
+        local = build_site_lookup(near.unit_sites().detach(), 8, near.sites_per_cell)
+        return local + (torch.arange(4, dtype=torch.int32) * 256)[:, None, None]
+
     assert near.refresh_lookup(force=True) == 1  # identical Fibonacci sites share one build
+    assert torch.equal(near.lookup, fresh())
     with torch.no_grad():
         near.sites[2].copy_(F.normalize(torch.randn(256, 3), dim=-1))
     assert near.refresh_lookup() == 1
-    fresh = build_site_lookup(near.unit_sites().detach(), 8, near.sites_per_cell)
-    assert torch.equal(near.lookup, fresh)
+    assert torch.equal(near.lookup, fresh())
     # Automatic refresh in training mode, every refresh_every calls.
     with torch.no_grad():
         near.sites[1].copy_(F.normalize(torch.randn(256, 3), dim=-1))
@@ -277,9 +283,9 @@ def test_lookup_refresh_rebuilds_only_moved_probes_and_every_n_calls() -> None:
     args = (torch.rand(5, 3), random_dirs(5), torch.rand(5, 1))
     near(*args)
     near(*args)
-    assert not torch.equal(near.lookup, build_site_lookup(near.unit_sites().detach(), 8, near.sites_per_cell))
+    assert not torch.equal(near.lookup, fresh())
     near(*args)
-    assert torch.equal(near.lookup, build_site_lookup(near.unit_sites().detach(), 8, near.sites_per_cell))
+    assert torch.equal(near.lookup, fresh())
 
 
 def test_near_field_gradcheck_float64() -> None:
@@ -354,3 +360,18 @@ def test_param_groups_and_gradients_reach_every_light_parameter() -> None:
         for p in g["params"]:
             assert p.grad is not None and float(p.grad.abs().sum()) > 0, g["name"]
     assert Illumination(lr={"cubemap": 1.0}).param_groups()[0]["lr"] == 1.0
+
+
+def test_a_single_probe_is_used_alone() -> None:
+    near = single_probe(num_sites=64, lookup_resolution=4)
+    near.kappa_table.fill_(50.0)
+    dirs = random_dirs(100)
+    c, a = near(torch.rand(100, 3), dirs, torch.rand(100, 1))
+    with torch.no_grad():
+        cand = near.lookup[0].long()
+        sites = near.unit_sites()[0]
+        picked = cand[cell_of_direction(dirs, 4)]  # (n, k)
+        logits = 50.0 * (sites[picked] * dirs[:, None]).sum(-1)
+        ref = (torch.softmax(logits, -1) * near.colours[0][picked]).sum(-1)
+    torch.testing.assert_close(c[:, 0], ref)
+    torch.testing.assert_close(a[:, 0], torch.sigmoid(near.blend_logits.detach()).expand(100))

@@ -155,3 +155,11 @@ def test_shape_errors_name_the_argument() -> None:
     g["normal"] = g["normal"][..., :2]
     with pytest.raises(ConfigError, match="normal"):
         DeferredShader(None)(**g)
+
+
+def test_nothing_to_shade() -> None:
+    g = gbuffer()
+    g["alpha"] = torch.zeros(3, 4, 1)
+    light = Illumination(far={"face_size": 4}, near={"num_probes": 3, "num_sites": 16, "lookup_resolution": 2})
+    out = DeferredShader(light)(**g)
+    assert torch.equal(out["color"], g["albedo_pre"]) and not bool(out["mask"].any())

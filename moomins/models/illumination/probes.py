@@ -103,7 +103,9 @@ class NearField(nn.Module):
         self.blend_logits = nn.Parameter(torch.full((num_probes,), float(init_blend_logit)))
         self.register_buffer("positions", torch.rand(num_probes, 3) * 2.0 - 1.0)
         self.register_buffer("kappa_table", torch.tensor(KAPPA_TABLE))
-        # The table and the sites it was built from: derived state, rebuilt lazily after loading.
+        # The table (V, C, k) of candidate sites as indices into the flattened V * K sites (so a
+        # pixel's gather needs no offset arithmetic), and the sites it was built from: derived
+        # state, rebuilt lazily after loading.
         self.register_buffer("lookup", torch.empty(0, dtype=torch.int32), persistent=False)
         self.register_buffer("_sites_at_build", torch.empty(0), persistent=False)
         self._calls_since_refresh = 0
@@ -149,9 +151,10 @@ class NearField(nn.Module):
         previous: Optional[int] = None
         for v in torch.nonzero(todo).flatten().tolist():
             if previous is not None and torch.equal(sites[v], sites[previous]):
-                self.lookup[v] = self.lookup[previous]
+                self.lookup[v] = self.lookup[previous] + (v - previous) * self.num_sites
             else:
-                self.lookup[v] = build_site_lookup(sites[v : v + 1], self.lookup_resolution, self.sites_per_cell)[0]
+                local = build_site_lookup(sites[v : v + 1], self.lookup_resolution, self.sites_per_cell)[0]
+                self.lookup[v] = local + v * self.num_sites
                 rebuilt += 1
             previous = v
         self._sites_at_build = sites.clone()
@@ -201,11 +204,10 @@ class NearField(nn.Module):
             used -= 1
         idx, weights = idx[:used], weights[:used]
         cell = cell_of_direction(directions, self.lookup_resolution)  # (n,)
-        # Candidate sites (k, E, n): flat index into the (V, C, k) table, then into the V * K sites.
+        # Candidate sites (k, E, n) as int32 indices into the V * K sites, read from the (V, C, k) table.
         row = (idx * self.lookup.shape[1] + cell[None, :]) * k
         slot = torch.arange(k, device=idx.device)[:, None, None]
-        candidates = self.lookup.reshape(-1).index_select(0, (row[None] + slot).reshape(-1)).view(k, used, n)
-        flat = idx[None] * self.num_sites + candidates.long()
+        flat = self.lookup.reshape(-1).index_select(0, (row[None] + slot).reshape(-1)).view(k, used, n)
         sites_xyz = self.unit_sites().reshape(-1, 3).T.contiguous()
         kappa = kappa_from_roughness(roughness.reshape(-1), self.kappa_table.to(directions.dtype))
         per_probe = soft_voronoi_gathered(sites_xyz, self.colours.reshape(-1), flat, directions.T.contiguous(), kappa)

@@ -114,27 +114,29 @@ class _SoftVoronoiGathered(torch.autograd.Function):
     def forward(ctx, sites_xyz: Tensor, colours: Tensor, flat: Tensor, dirs: Tensor, kappa: Tensor) -> Tensor:
         k, b, n = flat.shape
         index = flat.reshape(-1)
-        dot = sites_xyz[0].index_select(0, index).view(k, b, n) * dirs[0]
-        dot.addcmul_(sites_xyz[1].index_select(0, index).view(k, b, n), dirs[1])
-        dot.addcmul_(sites_xyz[2].index_select(0, index).view(k, b, n), dirs[2])
+        # Component-major gathers: three 1-D gathers are several times faster than one of rows.
+        s = [sites_xyz[c].index_select(0, index).view(k, b, n) for c in range(3)]
+        dot = s[0] * dirs[0]
+        dot.addcmul_(s[1], dirs[1])
+        dot.addcmul_(s[2], dirs[2])
         p = dot * kappa
         p -= p.amax(dim=0, keepdim=True)
         p.exp_()
         p /= p.sum(dim=0, keepdim=True)
         col = colours.index_select(0, index).view(k, b, n)
         value = (p * col).sum(dim=0)
-        ctx.save_for_backward(sites_xyz, flat, dirs, kappa, dot, p, col, value)
+        ctx.save_for_backward(flat, dirs, kappa, dot, p, col, value, *s)
+        ctx.num_sites = sites_xyz.shape[1]
         return value
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        sites_xyz, flat, dirs, kappa, dot, p, col, value = ctx.saved_tensors
+        flat, dirs, kappa, dot, p, col, value, *s = ctx.saved_tensors
         need_sites, need_colours, _, need_dirs, need_kappa = ctx.needs_input_grad
-        k, b, n = flat.shape
         index = flat.reshape(-1)
         grad_sites = grad_colours = grad_dirs = grad_kappa = None
         if need_colours:
-            grad_colours = torch.zeros_like(sites_xyz[0]).index_add_(0, index, (p * grad).reshape(-1))
+            grad_colours = dot.new_zeros(ctx.num_sites).index_add_(0, index, (p * grad).reshape(-1))
         if need_sites or need_dirs or need_kappa:
             # d value / d logit_m = p_m (c_m - value)
             grad_logits = (col - value).mul_(p).mul_(grad)
@@ -142,15 +144,10 @@ class _SoftVoronoiGathered(torch.autograd.Function):
                 grad_kappa = (grad_logits * dot).sum(dim=(0, 1))
             grad_dot = grad_logits.mul_(kappa)
             if need_dirs:
-                grad_dirs = torch.stack(
-                    [(grad_dot * sites_xyz[c].index_select(0, index).view(k, b, n)).sum(dim=(0, 1)) for c in range(3)]
-                )
+                grad_dirs = torch.stack([(grad_dot * s[c]).sum(dim=(0, 1)) for c in range(3)])
             if need_sites:
                 grad_sites = torch.stack(
-                    [
-                        torch.zeros_like(sites_xyz[c]).index_add_(0, index, (grad_dot * dirs[c]).reshape(-1))
-                        for c in range(3)
-                    ]
+                    [dot.new_zeros(ctx.num_sites).index_add_(0, index, (grad_dot * dirs[c]).reshape(-1)) for c in range(3)]
                 )
         return grad_sites, grad_colours, None, grad_dirs, grad_kappa
 
@@ -161,7 +158,7 @@ def soft_voronoi_gathered(sites_xyz: Tensor, colours: Tensor, flat: Tensor, dirs
     Args:
         sites_xyz: (3, M) unit site directions of all probes, component-major (M = V * K).
         colours: (M,) site intensities.
-        flat: (k, B, n) int64 indices into M: the k candidate sites of each probe b and pixel.
+        flat: (k, B, n) int32 or int64 indices into M: the k candidate sites of each probe and pixel.
         dirs: (3, n) unit directions w, component-major.
         kappa: (n,) softmax sharpness.
 

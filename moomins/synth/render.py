@@ -18,7 +18,6 @@ samples).
 
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -35,7 +34,7 @@ from moomins.synth.objects import ObjectModel
 VARIANTS = ("auto", "scalar_rgb", "llvm_ad_rgb")
 _PROBE = (
     "import mitsuba as mi; mi.set_variant('llvm_ad_rgb'); mi.set_log_level(mi.LogLevel.Error);"
-    "s = mi.load_dict(mi.cornell_box()); s.integrator(); import numpy as np;"
+    "s = mi.load_dict(mi.cornell_box()); import numpy as np;"
     "img = np.array(mi.render(s, spp=2)); assert img.shape[-1] == 3"
 )
 
@@ -45,8 +44,7 @@ def _llvm_works() -> bool:
     """Whether the LLVM variant renders here. Probed in a child process because drjit
     aborts the whole process (not an exception) when it finds an LLVM too old for its IR."""
     try:
-        res = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, timeout=300,
-                             env={**os.environ, "DRJIT_NUM_THREADS": "1"})
+        res = subprocess.run([sys.executable, "-c", _PROBE], capture_output=True, timeout=300)
     except (OSError, subprocess.TimeoutExpired):
         return False
     return res.returncode == 0

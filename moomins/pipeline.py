@@ -91,7 +91,7 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
         R, t = poses.matrices()
         placed = compose_instances(surfels.activated(), R, t, torch.arange(poses.J))
         generator = torch.Generator().manual_seed(seed + 5)
-        illumination.reset_positions(placed.means.min(0).values, placed.means.max(0).values, generator)
+        illumination.reset_probe_positions(placed.means.min(0).values, placed.means.max(0).values, generator)
     return MooMInsSystem(
         surfels=surfels,
         poses=poses,

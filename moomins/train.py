@@ -68,7 +68,12 @@ def run(cfg: DictConfig) -> int:
     return 0
 
 
-@hydra.main(config_path="../conf", config_name="train", version_base="1.3")
+# An absolute path: a relative one resolves only when this module runs as __main__, and the
+# console script `moomins-train` imports it instead.
+CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
+
+
+@hydra.main(config_path=CONFIG_DIR, config_name="train", version_base="1.3")
 def _hydra_main(cfg: DictConfig) -> None:
     try:
         code = run(cfg)

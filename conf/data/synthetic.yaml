@@ -5,7 +5,7 @@ instances: 20
 width: 320
 height: 240
 seed: 0
-cache_dir: null       # null: $MOOMINS_CACHE or ~/.cache/moomins/synthetic
+cache_dir: null       # null: $MOOMINS_CACHE/synthetic, else ~/.cache/moomins/synthetic
 image_id: 0
 obj_id: 1
 visib_fract_min: 0.0

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from moomins.eval.correspondence import match_by_iou
-from moomins.eval.poses import pose_errors
+from moomins.eval.poses import errors_under_alignment, pose_errors
 from moomins.geometry import DegenerateAlignmentError
 from moomins.scene import MultiInstanceScene
 
@@ -68,28 +68,13 @@ class PoseEvaluator:
         # Per-instance errors of every matched instance, removed ones included, with the
         # alignment fitted on the active ones.
         matched = self.gt_index >= 0
-        per_all = pose_errors_under(errors.alignment, R[matched], t[matched],
-                                    self.reference.gt_R[self.gt_index[matched]],
-                                    self.reference.gt_t[self.gt_index[matched]])
+        per_all = errors_under_alignment(R[matched], t[matched], self.reference.gt_R[self.gt_index[matched]],
+                                         self.reference.gt_t[self.gt_index[matched]], errors.alignment)
         re = np.full(len(R), np.nan)
         te = np.full(len(R), np.nan)
         re[matched], te[matched] = per_all
         return {"mre_deg": errors.mre_deg, "mte": errors.mte, "re_deg": re, "te": te,
                 "alignment": errors.alignment}
-
-
-def pose_errors_under(alignment: tuple, est_R: np.ndarray, est_t: np.ndarray, gt_R: np.ndarray,
-                      gt_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-instance rotation (deg) / translation errors under a GIVEN Sim(3) (no re-fit)."""
-    from moomins.eval.poses import camera_in_object
-    from moomins.geometry import rotation_angle_deg
-
-    s, Ra, ta = alignment
-    R_est, p_est = camera_in_object(np.asarray(est_R, float), np.asarray(est_t, float))
-    R_gt, p_gt = camera_in_object(np.asarray(gt_R, float), np.asarray(gt_t, float))
-    p_al = s * p_est @ Ra.T + ta
-    R_al = Ra[None] @ R_est
-    return rotation_angle_deg(np.swapaxes(R_al, -1, -2) @ R_gt), np.linalg.norm(p_gt - p_al, axis=-1)
 
 
 class EvaluationCallback(L.Callback):

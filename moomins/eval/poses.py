@@ -178,6 +178,24 @@ def pose_errors(
     return PoseErrors(rot, trans, float(rot.mean()), float(trans.mean()), _as_tuple(sim3), choice - 1)
 
 
+def errors_under_alignment(
+    est_R: np.ndarray | torch.Tensor,
+    est_t: np.ndarray | torch.Tensor,
+    gt_R: np.ndarray | torch.Tensor,
+    gt_t: np.ndarray | torch.Tensor,
+    alignment: tuple,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-instance (rotation deg, translation) errors under a GIVEN alignment, not re-fitted.
+
+    For instances that did not take part in the fit (e.g. removed ones during a run): their
+    errors in the gauge the others fixed.
+    """
+    est_R, est_t, gt_R, gt_t = map(_as_f64, (est_R, est_t, gt_R, gt_t))
+    R_est, p_est = camera_in_object(est_R, est_t)
+    R_gt, p_gt = camera_in_object(gt_R, gt_t)
+    return _errors(R_est, p_est, R_gt, p_gt, _as_tuple(alignment))
+
+
 def _as_tuple(sim3: tuple) -> tuple[float, np.ndarray, np.ndarray]:
     s, R, t = sim3
     return float(s), np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)

@@ -25,6 +25,7 @@ from moomins.losses import (
     mask_bce_loss,
     normal_consistency_loss,
     photometric_loss,
+    term_active,
     total_loss,
 )
 from moomins.masking import masked_render
@@ -160,12 +161,14 @@ class MooMInsSystem(L.LightningModule):
         estimate = masked_render(rendered["c_pre"], out.alpha, batch["m_diff_kept"], batch["m_v_drop"],
                                  batch["background"])
         depth_for_normals = out.median_depth if cfg.normal_depth == "median" else out.depth
-        terms = {
-            "photometric": photometric_loss(estimate, batch["target"], cfg.lambda_ssim),
-            "mask": mask_bce_loss(out.alpha, batch["m_a_kept"]),
-            "normal": normal_consistency_loss(out.normal, depth_for_normals, out.alpha, self.K),
-            "distortion": distortion_loss(out.distortion),
+        # Terms before their start step are not computed at all (the normal term is not cheap).
+        compute = {
+            "photometric": lambda: photometric_loss(estimate, batch["target"], cfg.lambda_ssim),
+            "mask": lambda: mask_bce_loss(out.alpha, batch["m_a_kept"]),
+            "normal": lambda: normal_consistency_loss(out.normal, depth_for_normals, out.alpha, self.K),
+            "distortion": lambda: distortion_loss(out.distortion),
         }
+        terms = {name: (f() if term_active(name, step, cfg.loss_start) else None) for name, f in compute.items()}
         loss, weighted = total_loss(terms, cfg.loss_weights, step, cfg.loss_start)
 
         optimizer = self.optimizers()

@@ -1,0 +1,122 @@
+"""The LightningModule and the run pipeline: gradients, a real Trainer.fit, pose recovery."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from moomins.datamodules.multi_instance import InstanceDropoutDataset
+from moomins.datamodules.readers import load_scene
+from moomins.geometry import random_rotations_exact_angle, rotation_angle_deg
+from moomins.losses import photometric_loss
+from moomins.masking import masked_render
+from moomins.models.illumination import Illumination
+from moomins.models.initialisers import sphere_surfels
+from moomins.models.poses import InstancePoses
+from moomins.models.system import MooMInsSystem, SystemConfig
+from moomins.pipeline import build_system, train_scene
+from moomins.registry import INITIALISERS
+from tests.conftest import compose_config
+
+BACKEND = "torch"
+
+
+def _cfg(scene_dir: Path, steps: int, *extra: str):  # noqa: ANN202
+    return compose_config([
+        "data=bop", f"data.scene_dir={scene_dir}", f"trainer.max_steps={steps}", f"rasterizer={BACKEND}",
+        "model.surfels.count=400", "trainer.enable_progress_bar=false", *extra,
+    ])
+
+
+def test_gradients_reach_surfels_poses_and_light_only(tiny_die_scene_dir: Path) -> None:
+    cfg = _cfg(tiny_die_scene_dir, 10)
+    scene = load_scene(cfg.data)
+    system = build_system(cfg, scene, INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
+    item = InstanceDropoutDataset(scene, 10, instance_dropout=0.0)[0]
+    rendered = system.render(item["kept_index"], dropout=True, diffuse_only=False)
+    out = rendered["raster"]
+    estimate = masked_render(rendered["c_pre"], out.alpha, item["m_diff_kept"], item["m_v_drop"], item["background"])
+    photometric_loss(estimate, item["target"]).backward()
+    for name, p in system.surfels.params.items():
+        assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
+    assert float(system.poses.rot6d.grad.abs().sum()) > 0 and float(system.poses.trans.grad.abs().sum()) > 0
+    light = [p for g in system.illumination.param_groups() for p in g["params"]]
+    assert light and any(p.grad is not None and float(p.grad.abs().sum()) > 0 for p in light)
+    # Everything with a gradient is one of those three parts; the camera and G_multi are not
+    # parameters at all.
+    learnable = {id(p) for p in list(system.surfels.parameters()) + list(system.poses.parameters()) + light}
+    assert all(id(p) in learnable for p in system.parameters() if p.grad is not None)
+    assert not system.K.requires_grad and rendered["scene"].means.grad_fn is not None
+
+
+def _events(run_dir: Path, tag: str) -> list[float]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    files = list(run_dir.rglob("events.out.tfevents.*"))
+    assert files, "no TensorBoard events written"
+    values: list[tuple[int, float]] = []
+    for f in files:
+        acc = EventAccumulator(str(f))
+        acc.Reload()
+        if tag in acc.Tags()["scalars"]:
+            values += [(e.step, e.value) for e in acc.Scalars(tag)]
+    return [v for _, v in sorted(values)]
+
+
+def test_fit_lowers_the_loss_and_writes_every_output(tiny_die_scene_dir: Path, tmp_path: Path) -> None:
+    cfg = _cfg(tiny_die_scene_dir, 30, "trainer.log_every_n_steps=1", "model.gaussian_dropout=0.0",
+               "model.instance_dropout=0.0", "model.background=black")
+    scene = load_scene(cfg.data)
+    summary = train_scene(cfg, scene, tmp_path)
+    for name in ("poses.json", "canonical.ply", "metrics.json", "renders/render.png", "renders/overlay.png"):
+        assert (tmp_path / name).is_file(), name
+    assert not (tmp_path / "RUNNING").exists()
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert metrics["status"] == "finished" and metrics["steps"] == 30 and metrics["units"] == "mm"
+    for stage in ("init", "final"):
+        assert set(metrics[stage]) >= {"mre_deg", "mte", "chamfer"}
+        assert metrics[stage]["mre_deg"] is not None and math.isfinite(metrics[stage]["mre_deg"])
+    assert len(metrics["instances"]) == scene.J and summary["steps"] == 30
+    poses = json.loads((tmp_path / "poses.json").read_text())
+    assert len(poses) == scene.J and len(poses[0]["cam_R_m2c"]) == 9 and poses[0]["removed"] is False
+    losses = _events(tmp_path, "loss/total")
+    assert len(losses) >= 20
+    assert np.mean(losses[-5:]) < 0.95 * np.mean(losses[:5])
+
+
+def test_single_instance_pose_recovers_from_five_degrees() -> None:
+    """Known textured surfels render the target; the pose alone is optimised from 5 deg off."""
+    torch.manual_seed(0)
+    surfels = sphere_surfels(radius=20.0, count=600, channels=3)
+    with torch.no_grad():  # a texture: colour varies over the sphere so rotation is observable
+        d = surfels.params["means"] / 20.0
+        surfels.params["albedo"].copy_(0.5 + 0.4 * torch.sin(3.0 * d[:, [0, 1, 2]] + torch.tensor([0.0, 2.0, 4.0])))
+        surfels.params["opacity_logits"].fill_(4.0)
+    K = torch.tensor([[300.0, 0.0, 47.5], [0.0, 300.0, 47.5], [0.0, 0.0, 1.0]])
+    R_gt = random_rotations_exact_angle(1, 30.0, generator=torch.Generator().manual_seed(2)).float()
+    t_gt = torch.tensor([[0.0, 0.0, 200.0]])
+    light = Illumination(use_far=False, use_near=False)
+
+    def make(R: torch.Tensor) -> MooMInsSystem:
+        return MooMInsSystem(surfels, InstancePoses(R, t_gt.clone()), light, K, 96, 96,
+                             rasterizer=BACKEND, config=SystemConfig(gaussian_dropout=0.0))
+
+    with torch.no_grad():
+        target = make(R_gt).render(torch.tensor([0]))["c_pre"]
+    R0 = random_rotations_exact_angle(1, 5.0, generator=torch.Generator().manual_seed(4)).float() @ R_gt
+    system = make(R0)
+    optimizer = torch.optim.Adam([system.poses.rot6d, system.poses.trans], lr=3e-3)
+    for step in range(200):
+        optimizer.zero_grad()
+        photometric_loss(system.render(torch.tensor([0]))["c_pre"], target).backward()
+        optimizer.step()
+        R, _ = system.poses.matrices()
+        error = float(rotation_angle_deg(R[0].detach().double().T @ R_gt[0].double()))
+        if error < 0.5:
+            break
+    assert error < 0.5, f"still {error:.2f} deg off after {step + 1} steps"

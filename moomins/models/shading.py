@@ -39,6 +39,13 @@ def pixel_rays(K: Tensor, height: int, width: int) -> Tensor:
     return pix @ torch.linalg.inv(K).T
 
 
+def _rays_at(K: Tensor, flat_index: Tensor, width: int) -> Tensor:
+    """K^-1 (x, y, 1) (n, 3) at the pixels with row-major flat indices (n,) only."""
+    xs = (flat_index % width).to(K.dtype)
+    ys = torch.div(flat_index, width, rounding_mode="floor").to(K.dtype)
+    return torch.stack([xs, ys, torch.ones_like(xs)], dim=-1) @ torch.linalg.inv(K).T
+
+
 def reflected_direction(towards_camera: Tensor, normal: Tensor) -> Tensor:
     """w_o = normalise(2 (ω·n) n − ω) for unit ω (n, 3) towards the camera and unit normals n (n, 3)."""
     cos = (towards_camera * normal).sum(-1, keepdim=True)
@@ -105,7 +112,7 @@ class DeferredShader(nn.Module):
         # anywhere else, so garbage (even NaN) in unshaded pixels cannot leak into the result.
         idx = torch.nonzero(mask.reshape(-1)).squeeze(-1)
         a = alpha.reshape(-1, 1).index_select(0, idx)
-        rays = pixel_rays(K.to(depth.dtype), height, width).reshape(-1, 3).index_select(0, idx)
+        rays = _rays_at(K.to(depth.dtype), idx, width)
         points = depth.reshape(-1, 1).index_select(0, idx) * rays
         towards_camera = F.normalize(-points, dim=-1)
         n = F.normalize(normal.reshape(-1, 3).index_select(0, idx), dim=-1)

@@ -375,3 +375,15 @@ def test_a_single_probe_is_used_alone() -> None:
         ref = (torch.softmax(logits, -1) * near.colours[0][picked]).sum(-1)
     torch.testing.assert_close(c[:, 0], ref)
     torch.testing.assert_close(a[:, 0], torch.sigmoid(near.blend_logits.detach()).expand(100))
+
+
+def test_loading_a_state_dict_invalidates_the_site_lookup() -> None:
+    trained = NearField(num_probes=2, num_sites=32, lookup_resolution=2)
+    with torch.no_grad():
+        trained.sites.copy_(F.normalize(torch.randn(2, 32, 3), dim=-1))
+        trained.colours.uniform_(0, 1)
+    fresh = NearField(num_probes=2, num_sites=32, lookup_resolution=2).eval()
+    args = (torch.rand(4, 3), random_dirs(4), torch.rand(4, 1))
+    fresh(*args)  # builds a table for the Fibonacci sites
+    fresh.load_state_dict(trained.state_dict())
+    torch.testing.assert_close(fresh(*args), trained.eval()(*args))

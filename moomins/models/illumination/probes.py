@@ -161,6 +161,11 @@ class NearField(nn.Module):
         self._calls_since_refresh = 0
         return rebuilt
 
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs) -> None:
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+        # Loaded sites invalidate the table; it is rebuilt on the next forward.
+        self.lookup = torch.empty(0, dtype=torch.int32, device=self.sites.device)
+
     def _maybe_refresh(self) -> None:
         if self.lookup.numel() == 0:
             self.refresh_lookup(force=True)

@@ -14,6 +14,7 @@ from moomins.models.illumination.cubemap import (
     build_mip_pyramid,
     direction_to_face_uv,
     face_uv_to_direction,
+    seam_padding_index,
     texel_centre_directions,
 )
 from moomins.models.illumination.probes import wendland_weights
@@ -90,20 +91,58 @@ def test_constant_cubemap_is_constant_at_every_roughness() -> None:
 
 
 @pytest.mark.parametrize("level", [0, 1, 3])
-def test_sampling_equals_grid_sample_with_border_clamp(level: int) -> None:
+def test_sampling_equals_grid_sample_away_from_the_seams(level: int) -> None:
     size = 16
     far = FarField(face_size=size)
     with torch.no_grad():
         far.cubemap.uniform_(0, 1)
     face_id = 4
-    uv = torch.rand(500, 2) * 2 - 1
-    uv[:20] = uv[:20].sign() * 0.999  # in the clamped half texel of the border
+    inner = 1.0 - 1.0 / (size >> level)  # the outermost texel centres
+    uv = (torch.rand(500, 2) * 2 - 1) * inner
     dirs = face_uv_to_direction(torch.full((500,), face_id), uv)
     rough = torch.full((500, 1), level / math.log2(size))
     out = far(dirs, rough)[:, 0]
     tex = build_mip_pyramid(far.cubemap.detach())[level][face_id]
-    ref = F.grid_sample(tex[None, None], uv[None, None], mode="bilinear", padding_mode="border", align_corners=False)
+    ref = F.grid_sample(tex[None, None], uv[None, None], mode="bilinear", align_corners=False)
     torch.testing.assert_close(out, ref.reshape(-1), atol=1e-5, rtol=1e-5)
+
+
+def test_seam_padding_reads_the_neighbouring_face() -> None:
+    size = 4
+    index = seam_padding_index(size)
+    own = torch.arange(6 * size * size).reshape(6, size, size)
+    assert torch.equal(index[:, 1:-1, 1:-1], own[..., None].expand(6, size, size, 3))
+    # +Z's right neighbour (u > 1, i.e. +x) is +X's left column (u' = -z/x -> -1), rows aligned.
+    assert torch.equal(index[4, 1:-1, -1, 0], own[0, :, 0])
+    # +X's left neighbour (u < -1, towards +z) is +Z's right column.
+    assert torch.equal(index[0, 1:-1, 0, 0], own[4, :, -1])
+    # A corner holds the three texels meeting at the cube corner, one from each face.
+    corner = index[4, 0, -1]
+    assert sorted((corner // (size * size)).tolist()) == sorted({4, 0, int(index[4, 0, 1, 0]) // (size * size)})
+
+
+EDGES = {
+    "+X/+Z": (lambda v, e: torch.stack([1 + e + 0 * v, v, 1 + 0 * v], -1),
+              lambda v, e: torch.stack([1 + 0 * v, v, 1 + e + 0 * v], -1)),
+    "+Z/-Y": (lambda v, e: torch.stack([v, -1 + 0 * v, 1 + e + 0 * v], -1),
+              lambda v, e: torch.stack([v, -1 - e + 0 * v, 1 + 0 * v], -1)),
+}
+
+
+@pytest.mark.parametrize("edge", sorted(EDGES))
+@pytest.mark.parametrize("level", [0, 2, 3, 4])
+def test_lookup_is_continuous_across_a_seam(level: int, edge: str) -> None:
+    far = FarField(face_size=16)
+    with torch.no_grad():
+        far.cubemap.uniform_(0, 1)
+    v = torch.rand(500) * 1.98 - 0.99  # along the whole edge, corners included
+    side_a, side_b = (f(v, 1e-5) for f in EDGES[edge])
+    assert len(set(direction_to_face_uv(side_a)[0].tolist())) == 1
+    assert set(direction_to_face_uv(side_a)[0].tolist()) != set(direction_to_face_uv(side_b)[0].tolist())
+    rough = torch.full((500, 1), level / 4.0)
+    with torch.no_grad():
+        jump = (far(F.normalize(side_a, dim=-1), rough) - far(F.normalize(side_b, dim=-1), rough)).abs()
+    assert float(jump.max()) < 1e-3
 
 
 def test_mip_levels_are_lerped() -> None:

@@ -17,21 +17,23 @@ the lower axis: x before y before z); ``face = 2 * axis + (d[axis] < 0)``, i.e. 
 u runs along a face's columns and v along its rows: texel (row i, column j) of an S×S face has
 its centre at u = (2j + 1)/S - 1, v = (2i + 1)/S - 1 (``grid_sample``'s align_corners=False).
 
-Seams: bilinear filtering is clamped at each face's border (``grid_sample``'s padding_mode=
-"border"): a direction within half a texel of an edge reads the edge texels of its own face
-rather than a blend with the neighbouring face. The seam is therefore continuous only up to the
-difference of the two edge texels, which is what nvdiffrast's "cube" mode would smooth; at
-256² (and 2 mip texels at the coarsest shared level) the difference is invisible after the
-light has been learned, and every texel still receives its gradient.
+Seams: before filtering, every face of every mip level is padded with a one-texel border read
+from its neighbouring faces (the texel of the neighbour that contains the direction through the
+border texel's centre). Bilinear filtering inside the padded face is then continuous across the
+edges, also at the coarse levels where a texel covers a large part of a face (rough surfaces
+read there; with a clamp, the 1×1 level would be a step function with six values). A padded
+corner texel is the mean of the three texels meeting at that cube corner, which keeps the lookup
+continuous along the edges right up to the corners (tested at every level).
 
-Sampling is written as explicit gathers from a flattened pyramid instead of ``grid_sample``:
-each pixel has its own face and its own pair of mip levels, which one ``grid_sample`` call
-cannot express. It is exactly ``grid_sample(mode="bilinear", padding_mode="border",
-align_corners=False)`` on the pixel's face and level (tested).
+Sampling is written as explicit gathers from a flattened padded pyramid instead of
+``grid_sample``: each pixel has its own face and its own pair of mip levels, which one
+``grid_sample`` call cannot express. Away from the face borders it is exactly
+``grid_sample(mode="bilinear", align_corners=False)`` on the pixel's face and level (tested).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -102,33 +104,77 @@ def build_mip_pyramid(faces: Tensor) -> list[Tensor]:
     return levels
 
 
-def _bilinear(flat: Tensor, offsets: Tensor, sizes: Tensor, level: Tensor, face: Tensor, uv: Tensor) -> Tensor:
-    """Border-clamped bilinear lookup of (face, uv) at a per-sample mip level.
+@functools.lru_cache(maxsize=16)
+def seam_padding_index(size: int) -> Tensor:
+    """Indices (6, S+2, S+2, 3) into a flattened (6, S, S) level that pad each face from its neighbours.
 
-    flat holds every level's (6, S_l, S_l) texels one after the other; offsets (L,) and sizes (L,)
-    locate level l. Returns (n,).
+    The padded texel is the mean of the three indexed texels. Interior entries repeat their own
+    texel; an edge entry (row i, column j) repeats the texel whose face contains the direction
+    through that border texel's centre (just beyond the edge); a corner entry holds the three
+    texels that meet at that cube corner (its face's corner texel and the two edge neighbours).
+    """
+    c = (2.0 * torch.arange(-1, size + 1, dtype=torch.float64) + 1.0) / size - 1.0
+    v, u = torch.meshgrid(c, c, indexing="ij")
+    uv = torch.stack([u, v], dim=-1).reshape(1, -1, 2).expand(6, -1, -1).reshape(-1, 2)
+    face = torch.arange(6).repeat_interleave((size + 2) ** 2)
+    other_face, other_uv = direction_to_face_uv(face_uv_to_direction(face, uv))
+    single = texel_index(other_face, other_uv, size).reshape(6, size + 2, size + 2)
+    index = single[..., None].repeat(1, 1, 1, 3)
+    last = size + 1
+    for row, col, inner_row, inner_col in ((0, 0, 1, 1), (0, last, 1, size), (last, 0, size, 1), (last, last, size, size)):
+        index[:, row, col] = torch.stack(
+            [single[:, inner_row, inner_col], single[:, inner_row, col], single[:, row, inner_col]], dim=-1
+        )
+    return index
+
+
+@functools.lru_cache(maxsize=16)
+def _padding_gathers(size: int) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`seam_padding_index` as one gather plus a fix of the 24 corners (fast to differentiate)."""
+    index = seam_padding_index(size)
+    padded = size + 2
+    last = padded - 1
+    face = torch.arange(6)[:, None]
+    corner_rc = torch.tensor([0, last, last * padded, last * padded + last])[None, :]
+    corners = (face * padded * padded + corner_rc).reshape(-1)
+    flat = index.reshape(-1, 3)
+    return flat[:, 0].contiguous(), corners, flat[corners].contiguous()
+
+
+def pad_faces(level: Tensor) -> Tensor:
+    """A (6, S, S) level padded from its neighbouring faces to (6, S+2, S+2) (see :func:`seam_padding_index`)."""
+    size = level.shape[-1]
+    main, corners, sources = (t.to(level.device) for t in _padding_gathers(size))
+    flat = level.reshape(-1)
+    padded = flat.index_select(0, main)
+    corner_values = flat.index_select(0, sources.reshape(-1)).view(-1, 3).mean(-1)
+    return padded.index_put((corners,), corner_values).view(6, size + 2, size + 2)
+
+
+def _bilinear(flat: Tensor, offsets: Tensor, sizes: Tensor, level: Tensor, face: Tensor, uv: Tensor) -> Tensor:
+    """Bilinear lookup of (face, uv) at a per-sample mip level in seam-padded faces.
+
+    flat holds every level's padded (6, S_l + 2, S_l + 2) texels one after the other; offsets (L,)
+    and sizes (L,) (the unpadded S_l) locate level l. Returns (n,).
     """
     size = sizes[level]
     size_f = size.to(uv.dtype)
-    # Continuous texel coordinates, texel centres at integers, clamped as padding_mode="border".
-    x = ((uv[:, 0] + 1.0) * size_f - 1.0) * 0.5
-    y = ((uv[:, 1] + 1.0) * size_f - 1.0) * 0.5
-    x = torch.minimum(x.clamp_min(0.0), size_f - 1.0)
-    y = torch.minimum(y.clamp_min(0.0), size_f - 1.0)
-    x0 = x.detach().floor().long()
-    y0 = y.detach().floor().long()
-    x1 = torch.minimum(x0 + 1, size - 1)
-    y1 = torch.minimum(y0 + 1, size - 1)
+    padded = size + 2
+    # Continuous texel coordinates in the padded face, texel centres at integers: u in [-1, 1]
+    # spans [0.5, S + 0.5], so the four taps always lie inside the padded face.
+    x = ((uv[:, 0] + 1.0) * size_f - 1.0) * 0.5 + 1.0
+    y = ((uv[:, 1] + 1.0) * size_f - 1.0) * 0.5 + 1.0
+    x0 = torch.minimum(x.detach().floor().long().clamp_min(0), size)
+    y0 = torch.minimum(y.detach().floor().long().clamp_min(0), size)
     fx = x - x0.to(uv.dtype)
     fy = y - y0.to(uv.dtype)
-    base = offsets[level] + face * size * size
-
-    def tap(row: Tensor, col: Tensor) -> Tensor:
-        return flat[base + row * size + col]
-
-    top = tap(y0, x0) * (1.0 - fx) + tap(y0, x1) * fx
-    bottom = tap(y1, x0) * (1.0 - fx) + tap(y1, x1) * fx
-    return top * (1.0 - fy) + bottom * fy
+    base = offsets[level] + face * padded * padded + y0 * padded + x0
+    # index_select rather than flat[...]: its backward is a fast index_add.
+    t00, t01 = flat.index_select(0, base), flat.index_select(0, base + 1)
+    t10, t11 = flat.index_select(0, base + padded), flat.index_select(0, base + padded + 1)
+    top = t00 + fx * (t01 - t00)
+    bottom = t10 + fx * (t11 - t10)
+    return top + fy * (bottom - top)
 
 
 class FarField(nn.Module):
@@ -154,9 +200,12 @@ class FarField(nn.Module):
     def forward(self, directions: Tensor, roughness: Tensor) -> Tensor:
         """c_far along unit directions (n, 3) for roughness (n, 1) in [0, 1]; returns (n, 1)."""
         levels = build_mip_pyramid(self.cubemap)
-        flat = torch.cat([lvl.reshape(-1) for lvl in levels])
-        sizes = torch.tensor([lvl.shape[-1] for lvl in levels], device=directions.device)
-        offsets = torch.cumsum(6 * sizes * sizes, 0) - 6 * sizes * sizes
+        device = self.cubemap.device
+        # One flat buffer of every seam-padded level: a single gather serves any (face, level).
+        flat = torch.cat([pad_faces(lvl).reshape(-1) for lvl in levels])
+        sizes = torch.tensor([lvl.shape[-1] for lvl in levels], device=device)
+        padded_texels = 6 * (sizes + 2) ** 2
+        offsets = torch.cumsum(padded_texels, 0) - padded_texels
         face, uv = direction_to_face_uv(directions)
         level = self.mip_level(roughness.reshape(-1))
         lo = level.detach().floor().long().clamp(0, self.num_levels - 1)

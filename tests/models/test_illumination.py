@@ -17,6 +17,7 @@ from moomins.models.illumination.cubemap import (
     seam_padding_index,
     texel_centre_directions,
 )
+from moomins.models.illumination.nearest import NearestProbeGrid, brute_force_nearest
 from moomins.models.illumination.probes import wendland_weights
 from moomins.models.illumination.voronoi import (
     KAPPA_TABLE,
@@ -426,3 +427,25 @@ def test_loading_a_state_dict_invalidates_the_site_lookup() -> None:
     fresh(*args)  # builds a table for the Fibonacci sites
     fresh.load_state_dict(trained.state_dict())
     torch.testing.assert_close(fresh(*args), trained.eval()(*args))
+
+
+@pytest.mark.parametrize("num_probes, resolution", [(128, 32), (40, 8), (6, 4)])
+def test_grid_search_finds_the_exact_nearest_probes(num_probes: int, resolution: int) -> None:
+    pos = torch.rand(num_probes, 3, dtype=torch.float64) * torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64)
+    grid = NearestProbeGrid(pos, min(8, num_probes), resolution)
+    pts = torch.rand(4000, 3, dtype=torch.float64) * 2.4 - 0.2  # inside and outside the grid
+    idx = grid(pts)
+    ref = brute_force_nearest(pts, pos, min(8, num_probes))
+    dist = torch.cdist(pts, pos)
+    torch.testing.assert_close(dist.gather(1, idx), dist.gather(1, ref), rtol=0, atol=1e-12)
+    assert bool((dist.gather(1, idx).diff(dim=-1) >= -1e-12).all())  # nearest first
+
+
+def test_moving_the_probes_rebuilds_the_search_grid() -> None:
+    near = NearField(num_probes=30, num_sites=16, lookup_resolution=2)
+    near.reset_positions(torch.zeros(3), torch.ones(3), torch.Generator().manual_seed(0))
+    pts = torch.rand(200, 3)
+    near.nearest_probes(pts)
+    near.positions.copy_(torch.rand(30, 3) + 5.0)  # moved in place, behind the grid's back
+    idx, _ = near.nearest_probes(pts)
+    assert torch.equal(idx.T, brute_force_nearest(pts, near.positions, 8))

@@ -15,6 +15,9 @@ so when B = 1, or when d_B = 0 because all coincide with P), the B probes get eq
 The same weights blend sigmoid(blend logit) into ā, the far/near mix of
 :class:`~moomins.models.illumination.Illumination`.
 
+The B nearest probes are found exactly with a voxel grid over the probes
+(:mod:`~moomins.models.illumination.nearest`), rebuilt whenever the positions change.
+
 The probe positions are buffers, not parameters (they are placed, then fixed: MooMIns optimises
 object, poses and light, and the brief's learning rates name no probe-position group).
 """
@@ -28,6 +31,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from moomins.errors import ConfigError
+from moomins.models.illumination.nearest import NearestProbeGrid
 from moomins.models.illumination.voronoi import (
     KAPPA_TABLE,
     build_site_lookup,
@@ -71,6 +75,8 @@ class NearField(nn.Module):
             calls (default 500, SV's interval); 0 disables (call :meth:`refresh_lookup` yourself).
         refresh_angle: a probe's table is rebuilt when one of its sites has turned by more than
             this many radians since the table was built (default 0.005, a tenth of a lookup texel).
+        grid_resolution: voxels per axis of the exact nearest-probe search grid (default 32; see
+            :mod:`~moomins.models.illumination.nearest`).
     """
 
     def __init__(
@@ -84,6 +90,7 @@ class NearField(nn.Module):
         init_blend_logit: float = 0.0,
         refresh_every: int = 500,
         refresh_angle: float = 0.005,
+        grid_resolution: int = 32,
     ) -> None:
         super().__init__()
         if num_probes < 1 or num_sites < 1 or sites_per_cell < 1 or num_blend < 1 or lookup_resolution < 1:
@@ -109,6 +116,8 @@ class NearField(nn.Module):
         self.register_buffer("lookup", torch.empty(0, dtype=torch.int32), persistent=False)
         self.register_buffer("_sites_at_build", torch.empty(0), persistent=False)
         self._calls_since_refresh = 0
+        self.grid_resolution = int(grid_resolution)
+        self._grid: Optional[NearestProbeGrid] = None
 
     def reset_positions(self, box_min: Tensor, box_max: Tensor, generator: Optional[torch.Generator] = None) -> None:
         """Place the probes uniformly at random in the axis-aligned box [box_min, box_max] (3,) each.
@@ -183,8 +192,11 @@ class NearField(nn.Module):
         """
         positions = self.positions.to(points.dtype)
         with torch.no_grad():
-            dist = torch.cdist(points.detach(), positions)
-            idx = dist.topk(self.num_blend, dim=-1, largest=False, sorted=True).indices.T.contiguous()
+            grid = self._grid
+            if grid is None or not grid.matches(positions):
+                # (Re)built whenever the probes were placed anew, loaded or converted.
+                grid = self._grid = NearestProbeGrid(positions, self.num_blend, self.grid_resolution)
+            idx = grid(points).T.contiguous()
         diff = points.T[:, None, :] - positions.T[:, idx]  # (3, B, n)
         # sqrt of a clamped square: differentiable, and no inf gradient where a probe sits on P.
         dist = diff.pow(2).sum(0).clamp_min(1e-24).sqrt()

@@ -32,15 +32,15 @@ from moomins.rasterizers.torch_composite import (
     Schedule,
     composite_backward,
     composite_forward,
-    dummy_geo_column,
+    dummy_geo_row,
 )
 from moomins.registry import RASTERIZERS
 
 DEFAULT_TILE = 4
-DEFAULT_BLOCK = 32
-DEFAULT_MEMORY_BUDGET_MB = 256.0
-# Live per-pair temporaries of a backward block (measured from the code: ~35 (n,L,P) tensors).
-_TEMPORARIES_PER_PAIR = 40
+DEFAULT_BLOCK = 16
+DEFAULT_MEMORY_BUDGET_MB = 16.0
+# Per-pair buffers of a backward block (torch_composite's workspace: 19 planes + a 7-plane stack).
+_TEMPORARIES_PER_PAIR = 28
 
 
 @RASTERIZERS.register("torch")
@@ -94,24 +94,27 @@ def rasterize_torch(
 
 
 def _geo_params(proj: ProjectedSurfels) -> Tensor:
-    """(N_GEO, M+1) per-surfel parameters (rows ``torch_composite.GEO_ROWS``) plus the dummy."""
+    """(M+1, N_GEO) per-surfel parameters (``torch_composite.GEO_COLUMNS``) plus the dummy row."""
     ray = proj.ray_transforms
     tu, tv, tw = ray[:, 0], ray[:, 1], ray[:, 2]
     col_x = torch.linalg.cross(tv, tw, dim=-1)  # dq/dx
     col_y = torch.linalg.cross(tw, tu, dim=-1)  # dq/dy
-    col_1 = torch.linalg.cross(tu, tv, dim=-1)
-    det = (tw * col_1).sum(-1)
+    det = (tw * torch.linalg.cross(tu, tv, dim=-1)).sum(-1)
     visible = proj.visible
     # Invisible surfels are never binned; give them harmless values so that no inf/NaN can
     # reach autograd through them (torch.where passes zero gradient to the unused branch).
     zc = torch.where(visible, tw[:, 2], torch.ones_like(tw[:, 2]))
-    geo = torch.stack([
-        col_x[:, 0], col_y[:, 0], col_x[:, 1], col_y[:, 1], col_x[:, 2], col_y[:, 2],
-        det / zc, det, proj.centers[:, 0], proj.centers[:, 1], zc, proj.opacities.to(ray.dtype),
-    ])
-    dummy = dummy_geo_column(ray.dtype, ray.device)
-    geo = torch.where(visible[None, :], geo, dummy)
-    return torch.cat([geo, dummy], 1)
+    plane = torch.stack([col_x[:, 0], col_y[:, 0], col_x[:, 1], col_y[:, 1], col_x[:, 2],
+                         col_y[:, 2], det / zc], 1)
+    # q is homogeneous: scale it (and det, which divides by q_z) to at most 1 per surfel, so the
+    # compositing's clamped 1/q_z can never overflow. The outputs do not depend on this scale.
+    norm = plane.detach().abs().amax(1).clamp_min(torch.finfo(ray.dtype).tiny)
+    plane = plane / norm[:, None]
+    geo = torch.cat([plane, torch.stack([det / norm, proj.centers[:, 0], proj.centers[:, 1], zc,
+                                         proj.opacities.to(ray.dtype)], 1)], 1)
+    dummy = dummy_geo_row(ray.dtype, ray.device)
+    geo = torch.where(visible[:, None], geo, dummy)
+    return torch.cat([geo, dummy], 0)
 
 
 class _Composite(torch.autograd.Function):
@@ -146,7 +149,6 @@ class _Composite(torch.autograd.Function):
         geo, vals, background = ctx.saved_tensors
         bins, res, schedule, setup = ctx.state
         width, height, near, far, block, _, n_feat = setup
-        zeros_like = torch.zeros_like
 
         def tiles(img: Optional[Tensor], channels: int) -> Tensor:
             if img is None:
@@ -169,7 +171,6 @@ class _Composite(torch.autograd.Function):
         grad_bg = None
         if background is not None and ctx.needs_input_grad[2] and g_feat is not None:
             grad_bg = (ctx.t_final_image * g_feat).sum((0, 1))
-        del zeros_like
         return grad_geo, grad_vals, grad_bg, None, None, None
 
 

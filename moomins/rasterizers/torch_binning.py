@@ -59,13 +59,13 @@ def bin_surfels(proj: ProjectedSurfels, width: int, height: int, tile: int = 4) 
     lengths = tx1 - tx0
     span_of_entry = repeat_index(lengths)
     first_entry = torch.cumsum(lengths, 0) - lengths
-    local = torch.arange(span_of_entry.shape[0], device=device) - first_entry[span_of_entry]
-    tile_id = tile_row[span_of_entry] * tiles_x + tx0[span_of_entry] + local
+    tile_id = ((tile_row * tiles_x + tx0 - first_entry).index_select(0, span_of_entry)
+               + torch.arange(span_of_entry.shape[0], device=device))
     n_tiles = tiles_x * tiles_y
     # Small keys sort fastest (the CPU sort of int16 is several times quicker than int64's).
     key_dtype = torch.int16 if n_tiles < 2**15 else (torch.int32 if n_tiles < 2**31 else torch.int64)
     perm = torch.sort(tile_id.to(key_dtype), stable=True).indices
-    surfel_ids = surfel[span_of_entry][perm]
+    surfel_ids = surfel.index_select(0, span_of_entry.index_select(0, perm))
     counts = torch.bincount(tile_id, minlength=n_tiles)
     offsets = torch.cumsum(counts, 0) - counts
     return TileBins(tile, tiles_x, tiles_y, surfel_ids, offsets, counts)
@@ -88,84 +88,111 @@ def repeat_index(lengths: Tensor) -> Tensor:
     return torch.cumsum(marks, 0)
 
 
+# Surfels per binning step: keeps the per-row float64 arrays (~10 rows per surfel) in cache.
+_BIN_CHUNK = 4096
+
+
 def _tile_row_spans(proj: ProjectedSurfels, tile: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per visible surfel (in compositing order) and tile row it reaches: tile columns [tx0, tx1).
 
-    Returns (surfel, tile_row, tx0, tx1), each (S,) int64. Float64 on the surfel rows (few).
+    Returns (surfel, tile_row, tx0, tx1), each (S,) int64, in compositing order then tile row.
     """
-    device = proj.bboxes.device
     order = proj.order
-    box_all = proj.bboxes[order]
-    live = proj.visible[order] & (box_all[:, 2] > box_all[:, 0]) & (box_all[:, 3] > box_all[:, 1])
-    ids = order[live]  # visible surfels in compositing order
-    box = box_all[live]
-    # Per surfel: q = x col_x + y col_y + col_1 with col_x = T_v x T_w, col_y = T_w x T_u,
-    # col_1 = T_u x T_v (the homogeneous-plane intersection, linear in the pixel).
-    ray = proj.ray_transforms.detach()[ids].to(torch.float64)
-    tu, tv, tw = ray[:, 0], ray[:, 1], ray[:, 2]
-    col_x = torch.linalg.cross(tv, tw, dim=-1)
-    col_y = torch.linalg.cross(tw, tu, dim=-1)
-    col_1 = torch.linalg.cross(tu, tv, dim=-1)
-    centre = proj.centers.detach()[ids].to(torch.float64)
-    rho_cut = proj.rho_cut[ids].to(torch.float64).clamp_min(0.0)
+    box_all = proj.bboxes.index_select(0, order)
+    live = (proj.visible.index_select(0, order) & (box_all[:, 2] > box_all[:, 0])
+            & (box_all[:, 3] > box_all[:, 1]))
+    keep = torch.nonzero(live).squeeze(1)
+    ids = order.index_select(0, keep)  # visible surfels in compositing order
+    box = box_all.index_select(0, keep).T.contiguous()  # (4, S): x0, y0, x1, y1
+    coef = _row_coefficients(proj, ids)  # (9, S) float64
+    parts = [_spans_of(ids[i:i + _BIN_CHUNK], box[:, i:i + _BIN_CHUNK], coef[:, i:i + _BIN_CHUNK], tile)
+             for i in range(0, ids.shape[0], _BIN_CHUNK)]
+    if not parts:
+        empty = torch.zeros(0, dtype=torch.int64, device=order.device)
+        return empty, empty, empty, empty
+    return tuple(torch.cat(column) for column in zip(*parts))  # type: ignore[return-value]
 
-    rows_per = box[:, 3] - box[:, 1]
+
+def _spans_of(ids: Tensor, box: Tensor, coef: Tensor, tile: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``_tile_row_spans`` for one chunk of surfels (box (4,S), coef (9,S))."""
+    device = ids.device
+    f64 = torch.float64
+    box_x0, box_y0, box_x1, box_y1 = box.unbind(0)
+    rows_per = box_y1 - box_y0
     owner = repeat_index(rows_per)
     first_row = torch.cumsum(rows_per, 0) - rows_per
-    y = box[owner, 1] + torch.arange(owner.shape[0], device=device) - first_row[owner]
-    lo, hi = _row_interval(col_x[owner], y.to(torch.float64)[:, None] * col_y[owner] + col_1[owner],
-                           centre[owner], rho_cut[owner], y.to(torch.float64))
-    x_lo = torch.ceil(lo - INTERVAL_MARGIN_PX).clamp_min(box[owner, 0].to(torch.float64))
-    x_hi = torch.floor(hi + INTERVAL_MARGIN_PX).clamp_max(box[owner, 2].to(torch.float64) - 1)
-    hit = x_hi >= x_lo  # some pixel centre of this row can reach alpha >= 1/255
-    owner, y = owner[hit], y[hit]
-    x_lo, x_hi = x_lo[hit].to(torch.int64), x_hi[hit].to(torch.int64)
+    y = (box_y0 - first_row).index_select(0, owner) + torch.arange(owner.shape[0], device=device)
+    inv_a, b1, b0, c2, c1, c0, cx, cy, half2 = (row.index_select(0, owner) for row in coef)
+    dy = y.to(f64).sub_(cy)
+    # Splat ellipse on this row: a x'^2 + 2 b x' + c <= 0 with x' = x - c_x. A negative
+    # discriminant (row misses the ellipse) or a row outside the disc gives NaN through sqrt,
+    # and fmin/fmax then ignore that part; a row missing both stays NaN and is dropped below.
+    b = b1.mul_(dy).add_(b0)
+    c = c2.mul_(dy).add_(c1, alpha=2.0).mul_(dy).add_(c0)
+    root = torch.mul(b, b).sub_(c.div_(inv_a)).sqrt_()
+    half = half2.sub_(dy.mul_(dy)).sqrt_()  # low-pass disc 2 |(x, y) - c|^2 <= rho_cut
+    lo = torch.fmin(torch.add(b, root).mul_(inv_a).neg_(), half.neg()).add_(cx)
+    hi = torch.fmax(root.sub_(b).mul_(inv_a), half).add_(cx)
+    x_lo = lo.sub_(INTERVAL_MARGIN_PX).ceil_().clamp_min_(box_x0.index_select(0, owner).to(f64))
+    x_hi = hi.add_(INTERVAL_MARGIN_PX).floor_().clamp_max_(box_x1.index_select(0, owner).to(f64) - 1)
+    hit = torch.nonzero(x_hi >= x_lo).squeeze(1)  # rows where some pixel can reach 1/255
+    owner, y = owner.index_select(0, hit), y.index_select(0, hit)
+    tx_lo = torch.div(x_lo.index_select(0, hit), tile, rounding_mode="floor").to(torch.int64)
+    tx_hi = torch.div(x_hi.index_select(0, hit), tile, rounding_mode="floor").to(torch.int64)
 
     # Merge the rows of one tile row: the hull of their intervals, per (surfel, tile row).
-    first_tile_row = torch.div(box[:, 1], tile, rounding_mode="floor")
-    n_tile_rows = torch.div(box[:, 3] - 1, tile, rounding_mode="floor") - first_tile_row + 1
+    first_tile_row = torch.div(box_y0, tile, rounding_mode="floor")
+    n_tile_rows = torch.div(box_y1 - 1, tile, rounding_mode="floor") - first_tile_row + 1
     slot_base = torch.cumsum(n_tile_rows, 0) - n_tile_rows
-    slot = slot_base[owner] + torch.div(y, tile, rounding_mode="floor") - first_tile_row[owner]
+    slot = ((slot_base - first_tile_row).index_select(0, owner)
+            + torch.div(y, tile, rounding_mode="floor"))
     n_slots = int(n_tile_rows.sum())
-    tx_lo = torch.full((n_slots,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=device)
-    tx_hi = torch.full((n_slots,), -1, dtype=torch.int64, device=device)
-    tx_lo.scatter_reduce_(0, slot, torch.div(x_lo, tile, rounding_mode="floor"), "amin")
-    tx_hi.scatter_reduce_(0, slot, torch.div(x_hi, tile, rounding_mode="floor"), "amax")
-    used = tx_hi >= 0
-    slot_owner = repeat_index(n_tile_rows)
-    slot_row = first_tile_row[slot_owner] + torch.arange(n_slots, device=device) - slot_base[slot_owner]
-    return ids[slot_owner[used]], slot_row[used], tx_lo[used], tx_hi[used] + 1
+    lo_t = torch.full((n_slots,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=device)
+    hi_t = torch.full((n_slots,), -1, dtype=torch.int64, device=device)
+    lo_t.scatter_reduce_(0, slot, tx_lo, "amin")
+    hi_t.scatter_reduce_(0, slot, tx_hi, "amax")
+    used = torch.nonzero(hi_t >= 0).squeeze(1)
+    slot_owner = repeat_index(n_tile_rows).index_select(0, used)
+    slot_row = (first_tile_row - slot_base).index_select(0, slot_owner) + used
+    return ids.index_select(0, slot_owner), slot_row, lo_t.index_select(0, used), hi_t.index_select(0, used) + 1
 
 
-def _row_interval(
-    slope: Tensor, offset: Tensor, centre: Tensor, rho_cut: Tensor, y: Tensor
-) -> tuple[Tensor, Tensor]:
-    """Hull of the pixel-centre x on row y where rho_3d <= rho_cut or rho_2d <= rho_cut.
+def _row_coefficients(proj: ProjectedSurfels, ids: Tensor) -> Tensor:
+    """(9, S) float64 per surfel: 1/a, b1, b0, c2, c1, c0, c_x, c_y, rho_cut / 2.
 
-    q(x) = offset + x slope (R,3). The splat ellipse q_x^2 + q_y^2 - rho_cut q_z^2 <= 0 is, on a
-    row, a x^2 + 2 b x + c <= 0. Where a <= 0 the region is unbounded along the row (an ellipse
-    reaching behind the camera): the whole row is kept. Returns (lo, hi), each (R,), possibly
-    +inf/-inf (empty) or -inf/+inf (whole row).
+    With q = h_u x h_v linear in the pixel, written about the centre as
+    q = x' col_x + y' col_y + q_c (col_x = T_v x T_w, col_y = T_w x T_u, q_c = q at the centre),
+    the ellipse rho_3d <= rho_cut is q_x^2 + q_y^2 - rho_cut q_z^2 <= 0, i.e. on row y' the
+    quadratic a x'^2 + 2 b x' + c <= 0 with b = b1 y' + b0 and c = c2 y'^2 + 2 c1 y' + c0.
     """
-    weights = torch.stack([torch.ones_like(rho_cut), torch.ones_like(rho_cut), -rho_cut], dim=-1)
-    a = (weights * slope * slope).sum(-1)
-    b = (weights * slope * offset).sum(-1)
-    c = (weights * offset * offset).sum(-1)
-    disc = b * b - a * c
-    bounded = a > 0
-    safe_a = torch.where(bounded, a, torch.ones_like(a))
-    root = torch.sqrt(disc.clamp_min(0.0))
-    inf = torch.full_like(a, float("inf"))
-    has = disc >= 0
-    lo3 = torch.where(bounded, torch.where(has, (-b - root) / safe_a, inf), -inf)
-    hi3 = torch.where(bounded, torch.where(has, (-b + root) / safe_a, -inf), inf)
-    # The low-pass disc: 2 |(x, y) - c|^2 <= rho_cut.
-    dy = y - centre[:, 1]
-    half2 = rho_cut / 2.0 - dy * dy
-    half = torch.sqrt(half2.clamp_min(0.0))
-    lo2 = torch.where(half2 >= 0, centre[:, 0] - half, inf)
-    hi2 = torch.where(half2 >= 0, centre[:, 0] + half, -inf)
-    return torch.minimum(lo3, lo2), torch.maximum(hi3, hi2)
+    f64 = torch.float64
+    t = proj.ray_transforms.detach().reshape(-1, 9).index_select(0, ids).to(f64).T.contiguous()
+    tu, tv, tw = t[0:3], t[3:6], t[6:9]
+
+    def cross(p: Tensor, q: Tensor) -> Tensor:
+        return torch.stack([p[1] * q[2] - p[2] * q[1], p[2] * q[0] - p[0] * q[2], p[0] * q[1] - p[1] * q[0]])
+
+    col_x, col_y, col_1 = cross(tv, tw), cross(tw, tu), cross(tu, tv)
+    centre = proj.centers.detach().index_select(0, ids).to(f64).T.contiguous()
+    q_c = centre[0] * col_x + centre[1] * col_y + col_1
+    rho_cut = proj.rho_cut.index_select(0, ids).to(f64).clamp_min(0.0)
+
+    def form(p: Tensor, q: Tensor) -> Tensor:
+        return p[0] * q[0] + p[1] * q[1] - rho_cut * p[2] * q[2]
+
+    a = form(col_x, col_x)
+    coef = torch.stack([
+        a, form(col_x, col_y), form(col_x, q_c), form(col_y, col_y), form(col_y, q_c), form(q_c, q_c),
+        centre[0], centre[1], rho_cut / 2.0,
+    ])
+    # a <= 0: the region is unbounded along rows (an ellipse reaching behind the camera). Such a
+    # surfel keeps every row of its box whole: a = 1, b = 0, c = -huge gives the interval (-huge, huge).
+    unbounded = ~(a > 0)
+    if bool(unbounded.any()):
+        patch = torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0, -1e300], dtype=f64, device=a.device)
+        coef[:6] = torch.where(unbounded[None, :], patch[:, None], coef[:6])
+    coef[0] = 1.0 / coef[0]  # rows use 1 / a
+    return coef
 
 
 __all__ = ["TileBins", "bin_surfels", "repeat_index"]

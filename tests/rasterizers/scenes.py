@@ -132,16 +132,23 @@ def overlapping(seed: int = 0, n: int = 24, width: int = 13, height: int = 11) -
 
 
 def edge_on(seed: int = 0, n: int = 14, width: int = 12, height: int = 10) -> Scene:
-    """Normals nearly perpendicular to the viewing ray (and two exactly so)."""
+    """Normals nearly perpendicular to the viewing ray, and two exactly so.
+
+    The exact ones use quaternions whose rotation matrices are exact in floating point
+    ((1,1,1,1)/2 has normal (1,0,0); (1,-1,-1,-1)/2 has normal (0,1,0)) at centres with p_x = 0,
+    resp. p_y = 0, so n . p = 0 exactly in every implementation (no flip: n . p <= 0 holds).
+    """
     g = torch.Generator().manual_seed(seed)
     s = _base(g, n, width, height, focal=12.0, px_sigma=(1.0, 3.0))
     ray = s.means / s.means.norm(dim=-1, keepdim=True)
     side = torch.linalg.cross(ray, torch.randn(n, 3, generator=g, dtype=torch.float64), dim=-1)
     side = side / side.norm(dim=-1, keepdim=True)
     tilt = 1e-3 * torch.randn(n, 1, generator=g, dtype=torch.float64)
-    tilt[:2] = 0.0  # exactly edge-on: n . p = 0
-    normals = side + tilt * ray
-    s.quats = quats_with_normal(normals, g)
+    s.quats = quats_with_normal(side + tilt * ray, g)
+    s.quats[0] = torch.tensor([0.5, 0.5, 0.5, 0.5], dtype=torch.float64)
+    s.quats[1] = torch.tensor([0.5, -0.5, -0.5, -0.5], dtype=torch.float64)
+    s.means[0, 0] = 0.0
+    s.means[1, 1] = 0.0
     return s
 
 
@@ -212,3 +219,39 @@ FAMILIES: dict[str, Callable[..., Scene]] = {
     "one_tile_stop": one_tile_stop,
     "mixed": mixed,
 }
+
+
+# --- helpers shared by the rasterizer tests -------------------------------------------------
+
+OUTPUT_KEYS = ("features", "alpha", "normal", "depth", "median_depth", "distortion")
+
+
+def output(out, key: str) -> Tensor:
+    """An output of a backend (RasterOutput) or of ``dense_rasterize`` (dict) by name."""
+    return out[key] if isinstance(out, dict) else getattr(out, key)
+
+
+def loss_weights(scene: Scene, seed: int = 0) -> dict[str, Tensor]:
+    """Random per-pixel weights for every output, so one scalar loss exercises every backward
+    path. The distortion weight is large (its values are tiny: NDC depths differ little)."""
+    g = torch.Generator().manual_seed(1000 + seed)
+    widths = {"features": scene.features.shape[1], "normal": 3}
+    weights = {k: torch.randn(scene.height, scene.width, widths.get(k, 1), generator=g,
+                              dtype=torch.float64) for k in OUTPUT_KEYS}
+    weights["distortion"] = weights["distortion"] * 1e3
+    return weights
+
+
+def weighted_loss(out, weights: dict[str, Tensor]) -> Tensor:
+    """sum over outputs of <output, weight>."""
+    total = 0.0
+    for key, w in weights.items():
+        value = output(out, key)
+        total = total + (value * w.to(device=value.device, dtype=value.dtype)).sum()
+    return total  # type: ignore[return-value]
+
+
+def rel_err(a: Tensor, b: Tensor) -> float:
+    """max |a - b| / max(max |b|, tiny): the relative error the tests bound."""
+    a, b = a.detach().to(torch.float64).cpu(), b.detach().to(torch.float64).cpu()
+    return float((a - b).abs().max() / b.abs().max().clamp_min(1e-30)) if b.numel() else 0.0

@@ -5,7 +5,51 @@
 // No C++ exception crosses the ABI: failures return null / non-zero.
 #include "raster_plan.h"
 
+#include <mutex>
 #include <new>
+
+namespace mr {
+
+namespace {
+std::mutex pool_mutex;
+std::vector<Plan*> pool;  // at most kPoolSize idle plans
+constexpr size_t kPoolSize = 2;
+}  // namespace
+
+Plan* acquire_plan() {
+  {
+    std::lock_guard<std::mutex> lock(pool_mutex);
+    if (!pool.empty()) {
+      Plan* plan = pool.back();
+      pool.pop_back();
+      return plan;
+    }
+  }
+  return new Plan();
+}
+
+void release_plan(Plan* plan) {
+  if (plan == nullptr) return;
+  {
+    std::lock_guard<std::mutex> lock(pool_mutex);
+    if (pool.size() < kPoolSize) {
+      pool.push_back(plan);
+      return;
+    }
+  }
+  delete plan;
+}
+
+void clear_pool() {
+  std::vector<Plan*> idle;
+  {
+    std::lock_guard<std::mutex> lock(pool_mutex);
+    idle.swap(pool);
+  }
+  for (Plan* plan : idle) delete plan;
+}
+
+}  // namespace mr
 
 using namespace mr;
 
@@ -15,10 +59,13 @@ void* mr_plan_create(int64_t M, int D, int width, int height, double near_plane,
                      const double* K, const float* means, const float* quats, const float* scales,
                      const float* opacities, const float* features, const float* background,
                      int nthreads) {
+  Plan* plan = nullptr;
   try {
-    Plan* plan = new Plan();
+    plan = acquire_plan();
     plan->f = make_frame(width, height, D, near_plane, far_plane);
     plan->M = M;
+    plan->n = 0;
+    plan->n_pairs = 0;
     plan->nthreads = nthreads > 0 ? nthreads : 1;
     for (int c = 0; c < 9; ++c) plan->K[c] = K[c];
     plan->means.assign(means, means + 3 * M);
@@ -35,11 +82,15 @@ void* mr_plan_create(int64_t M, int D, int width, int height, double near_plane,
     timer.lap("pack + bin");
     return plan;
   } catch (...) {
+    delete plan;
     return nullptr;
   }
 }
 
-void mr_plan_free(void* handle) { delete static_cast<Plan*>(handle); }
+void mr_plan_free(void* handle) { release_plan(static_cast<Plan*>(handle)); }
+
+// Frees the recycled plans (their memory), e.g. after a large scene.
+void mr_pool_clear() { clear_pool(); }
 
 // Sizes: 0 visible surfels n, 1 entries (surfel-tile pairs), 2 pairs evaluated by the forward pass.
 int64_t mr_plan_count(void* handle, int what) {

@@ -19,7 +19,6 @@ namespace {
 struct BwdArgs {
   Frame f;
   const float* packed;
-  const int32_t* boxes;
   const int64_t* tile_offsets;
   const int32_t* tile_list;
   const int64_t* entry_base;
@@ -36,10 +35,10 @@ enum : int {
   B_T, B_S, B_A, B_DEPTH, B_B1, B_B2, B_GAL, B_GDA, B_GMED, B_GDIST, B_GN0, B_GN1, B_GN2, B_GF
 };
 
-template <int DT>
-void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch, float* acc) {
+// Scratch of one tile: the planes above (B_GF + D of them), then fdot and w (2 more).
+void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch) {
   const Frame& f = a.f;
-  const int D = DT > 0 ? DT : f.D;
+  const int D = f.D;
   const int stride = packed_stride(D), gstride = grad_stride(D);
   const int tx = tile % f.tiles_x, ty = tile / f.tiles_x;
   const int x0 = tx * TILE, y0 = ty * TILE;
@@ -48,10 +47,12 @@ void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch
 
   float* plane[B_GF];
   for (int k = 0; k < B_GF; ++k) plane[k] = scratch + k * TILE_PIX;
-  float* gfeat = scratch + B_GF * TILE_PIX;
-  int32_t* last = iscratch;
-  int32_t* medi = iscratch + TILE_PIX;
-  for (int k = 0; k < B_GF + D; ++k) std::fill(scratch + k * TILE_PIX, scratch + (k + 1) * TILE_PIX, 0.0f);
+  float* MR_RESTRICT gfeat = scratch + B_GF * TILE_PIX;
+  float* MR_RESTRICT fdot = gfeat + D * TILE_PIX;  // f_k . dL/dF per pixel of the current entry
+  float* MR_RESTRICT wbuf = fdot + TILE_PIX;       // w_k per pixel of the current entry
+  int32_t* MR_RESTRICT last = iscratch;
+  int32_t* MR_RESTRICT medi = iscratch + TILE_PIX;
+  std::fill(scratch, scratch + (B_GF + D + 2) * TILE_PIX, 0.0f);
   std::fill(last, last + 2 * TILE_PIX, -1);
 
   float* bg_part = a.tile_bg + (int64_t)tile * D;
@@ -95,124 +96,117 @@ void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch
     tile_last = std::max(tile_last, row_last[r]);
   }
 
+  float* MR_RESTRICT T = plane[B_T];
+  float* MR_RESTRICT S = plane[B_S];
+  const float* MR_RESTRICT acc_a = plane[B_A];
+  const float* MR_RESTRICT depth = plane[B_DEPTH];
+  const float* MR_RESTRICT b1 = plane[B_B1];
+  const float* MR_RESTRICT b2 = plane[B_B2];
+  const float* MR_RESTRICT gal = plane[B_GAL];
+  const float* MR_RESTRICT gda = plane[B_GDA];
+  const float* MR_RESTRICT gmed = plane[B_GMED];
+  const float* MR_RESTRICT gdist = plane[B_GDIST];
+  const float* MR_RESTRICT gn0 = plane[B_GN0];
+  const float* MR_RESTRICT gn1 = plane[B_GN1];
+  const float* MR_RESTRICT gn2 = plane[B_GN2];
   const int64_t begin = a.tile_offsets[tile], end = a.tile_offsets[tile + 1];
   // Entries behind every pixel's last contributor get zero partials.
   for (int64_t jj = begin + tile_last + 1; jj < end; ++jj) {
     const int32_t s = a.tile_list[jj];
-    const int32_t* box = a.boxes + 4 * (int64_t)s;
-    const int64_t e = entry_index(a.entry_base, box, s, tx, ty);
+    const int64_t e = entry_index(a.entry_base, record_box(a.packed + (int64_t)s * stride), s, tx, ty);
     std::fill(a.partials + e * gstride, a.partials + (e + 1) * gstride, 0.0f);
   }
 
   for (int32_t j = tile_last; j >= 0; --j) {
+    if (j >= PREFETCH_AHEAD) prefetch_record(a.packed + (int64_t)a.tile_list[begin + j - PREFETCH_AHEAD] * stride);
     const int32_t s = a.tile_list[begin + j];
     const float* MR_RESTRICT ps = a.packed + (int64_t)s * stride;
-    const int32_t* box = a.boxes + 4 * (int64_t)s;
-    const int64_t e = entry_index(a.entry_base, box, s, tx, ty);
-    std::fill(acc, acc + gstride * TILE, 0.0f);
-    const int r_lo = std::max(box[1], y0) - y0, r_hi = std::min(box[3], y0 + nrows) - y0;
-    const float n0 = ps[P_N], n1 = ps[P_N + 1], n2 = ps[P_N + 2];
-    const float tw0 = ps[P_TW], tw1 = ps[P_TW + 1];
-    const float* MR_RESTRICT fs = ps + P_F;
+    const Box box = record_box(ps);
+    float* out = a.partials + entry_index(a.entry_base, box, s, tx, ty) * gstride;
     const SurfConst sc = surf_const(ps);
-    for (int r = r_lo; r < r_hi; ++r) {
-      if (row_last[r] < j) continue;
-      const float y = (float)(y0 + r);
-      const RowConst rc = row_const(ps, y);
-      if (!row_may_hit(sc, rc, (float)x0)) continue;
-      const float dy = rc.dy;
-      const int o = r * TILE;
-      float* MR_RESTRICT T = plane[B_T] + o;
-      float* MR_RESTRICT S = plane[B_S] + o;
-      const float* MR_RESTRICT acc_a = plane[B_A] + o;
-      const float* MR_RESTRICT depth = plane[B_DEPTH] + o;
-      const float* MR_RESTRICT b1 = plane[B_B1] + o;
-      const float* MR_RESTRICT b2 = plane[B_B2] + o;
-      const float* MR_RESTRICT gal = plane[B_GAL] + o;
-      const float* MR_RESTRICT gda = plane[B_GDA] + o;
-      const float* MR_RESTRICT gmed = plane[B_GMED] + o;
-      const float* MR_RESTRICT gdist = plane[B_GDIST] + o;
-      const float* MR_RESTRICT gn0 = plane[B_GN0] + o;
-      const float* MR_RESTRICT gn1 = plane[B_GN1] + o;
-      const float* MR_RESTRICT gn2 = plane[B_GN2] + o;
-      const float* MR_RESTRICT gf = gfeat + o;
-      const int32_t* MR_RESTRICT last_r = last + o;
-      const int32_t* MR_RESTRICT medi_r = medi + o;
+    // The box rows, trimmed to rows with a pixel this far down its list and a possible hit.
+    int r_lo = std::max(box.y0, y0) - y0, r_hi = std::min(box.y1, y0 + nrows) - y0;
+    while (r_lo < r_hi && row_last[r_lo] < j) ++r_lo;
+    while (r_hi > r_lo && row_last[r_hi - 1] < j) --r_hi;
+    trim_rows(sc, x0, y0, r_lo, r_hi);
+    if (r_lo >= r_hi) {
+      std::fill(out, out + gstride, 0.0f);
+      continue;
+    }
+    const int q0 = r_lo * TILE, q1 = r_hi * TILE;
+    const float n0 = ps[P_N], n1 = ps[P_N + 1], n2 = ps[P_N + 2];
+    const float tw0 = sc.tw0, tw1 = sc.tw1;
+    const float* MR_RESTRICT fs = ps + P_F;
+    const float fx0 = (float)x0 - sc.cx, fy0 = (float)y0 - sc.cy;
+    // f_k . dL/dF outside the main loop, so that the main loop does not depend on D.
+    for (int q = q0; q < q1; ++q) fdot[q] = 0.0f;
+    for (int d = 0; d < D; ++d) {
+      const float fd = fs[d];
+      const float* MR_RESTRICT gfd = gfeat + d * TILE_PIX;
 #pragma omp simd
-      for (int l = 0; l < TILE; ++l) {
-        const float x = (float)(x0 + l);
-        const Pair p = eval_pair(sc, rc, x, near_plane);
-        const bool c = p.hit & (j <= last_r[l]);
-        const float inv_one_m = 1.0f / (1.0f - p.alpha);
-        const float Tk = T[l] * inv_one_m;
-        const float w = c ? p.alpha * Tk : 0.0f;
-        const float m = m_coef * (1.0f - near_plane * p.inv_z);
-        float g = gal[l] + n0 * gn0[l] + n1 * gn1[l] + n2 * gn2[l] + gda[l] * (p.z - depth[l]) +
-                  gdist[l] * (m * m * acc_a[l] - 2.0f * m * b1[l] + b2[l]);
-        for (int d = 0; d < D; ++d) g += fs[d] * gf[d * TILE_PIX + l];
-        const float dalpha = Tk * g - S[l] * inv_one_m;
-        S[l] = c ? S[l] + g * w : S[l];
-        T[l] = c ? Tk : T[l];
-        // Distortion: dD/dm_k = 2 w_k (m_k A - B1); dm/dz = m_coef near / z^2.
-        const float dmdz = m_coef * near_plane * p.inv_z * p.inv_z;
-        float dz = w * gda[l] + gdist[l] * 2.0f * w * (m * acc_a[l] - b1[l]) * dmdz;
-        dz += (c & (medi_r[l] == j)) ? gmed[l] : 0.0f;
-        dz = c ? dz : 0.0f;
-        // alpha = min(0.99, o G): no gradient where the clamp holds.
-        const bool open = c & p.open;
-        const float da = open ? dalpha : 0.0f;
-        const float drho = -0.5f * da * p.alpha;  // d(o exp(-rho/2))/drho = -alpha/2
-        // 3D branch: rho = u^2 + v^2, z = u T_w.x + v T_w.y + T_w.z, (u, v) = (q_x, q_y) / q_z.
-        const float gu = p.use3 ? 2.0f * drho * p.u + dz * tw0 : 0.0f;
-        const float gv = p.use3 ? 2.0f * drho * p.v + dz * tw1 : 0.0f;
-        const float dqx = gu * p.inv_qz, dqy = gv * p.inv_qz;
-        const float dqz = -(gu * p.u + gv * p.v) * p.inv_qz;
-        // Low-pass branch: rho = 2 |(x, y) - c|^2, z = T_w.z.
-        const float drho2 = p.use3 ? 0.0f : drho;
-        float* MR_RESTRICT ac = acc + l;
-        ac[(G_A + 0) * TILE] += p.dx * dqx;
-        ac[(G_A + 1) * TILE] += p.dx * dqy;
-        ac[(G_A + 2) * TILE] += p.dx * dqz;
-        ac[(G_B + 0) * TILE] += dy * dqx;
-        ac[(G_B + 1) * TILE] += dy * dqy;
-        ac[(G_B + 2) * TILE] += dy * dqz;
-        ac[(G_C + 0) * TILE] += dqx;
-        ac[(G_C + 1) * TILE] += dqy;
-        ac[(G_C + 2) * TILE] += dqz;
-        ac[(G_TW + 0) * TILE] += p.use3 ? dz * p.u : 0.0f;
-        ac[(G_TW + 1) * TILE] += p.use3 ? dz * p.v : 0.0f;
-        ac[(G_TW + 2) * TILE] += dz;
-        ac[G_CX * TILE] += -2.0f * LOWPASS * drho2 * p.dx;
-        ac[G_CY * TILE] += -2.0f * LOWPASS * drho2 * dy;
-        ac[G_O * TILE] += da * p.gauss;
-        ac[(G_N + 0) * TILE] += w * gn0[l];
-        ac[(G_N + 1) * TILE] += w * gn1[l];
-        ac[(G_N + 2) * TILE] += w * gn2[l];
-        for (int d = 0; d < D; ++d) ac[(G_F + d) * TILE] += w * gf[d * TILE_PIX + l];
-      }
+      for (int q = q0; q < q1; ++q) fdot[q] += fd * gfd[q];
     }
-    float* out = a.partials + e * gstride;
-    for (int k = 0; k < gstride; ++k) {
+    float sA0 = 0, sA1 = 0, sA2 = 0, sB0 = 0, sB1 = 0, sB2 = 0, sC0 = 0, sC1 = 0, sC2 = 0;
+    float sW0 = 0, sW1 = 0, sW2 = 0, sCX = 0, sCY = 0, sO = 0, sN0 = 0, sN1 = 0, sN2 = 0;
+#pragma omp simd reduction(+ : sA0, sA1, sA2, sB0, sB1, sB2, sC0, sC1, sC2, sW0, sW1, sW2, sCX, sCY, sO, sN0, sN1, sN2)
+    for (int q = q0; q < q1; ++q) {
+      const float dx = fx0 + (float)(q & (TILE - 1)), dy = fy0 + (float)(q / TILE);
+      const Pair p = eval_pair(sc, dx, dy, near_plane);
+      const bool c = p.hit & (j <= last[q]);
+      const float inv_one_m = 1.0f / (1.0f - p.alpha);
+      const float Tk = T[q] * inv_one_m;
+      const float w = c ? p.alpha * Tk : 0.0f;
+      const float m = m_coef * (1.0f - near_plane * p.inv_z);
+      const float g = gal[q] + n0 * gn0[q] + n1 * gn1[q] + n2 * gn2[q] + gda[q] * (p.z - depth[q]) +
+                      gdist[q] * (m * m * acc_a[q] - 2.0f * m * b1[q] + b2[q]) + fdot[q];
+      const float dalpha = Tk * g - S[q] * inv_one_m;
+      S[q] = c ? S[q] + g * w : S[q];
+      T[q] = c ? Tk : T[q];
+      wbuf[q] = w;
+      // Distortion: dD/dm_k = 2 w_k (m_k A - B1); dm/dz = m_coef near / z^2.
+      const float dmdz = m_coef * near_plane * p.inv_z * p.inv_z;
+      float dz = w * gda[q] + gdist[q] * 2.0f * w * (m * acc_a[q] - b1[q]) * dmdz;
+      dz += (c & (medi[q] == j)) ? gmed[q] : 0.0f;
+      dz = c ? dz : 0.0f;
+      // alpha = min(0.99, o G): no gradient where the clamp holds.
+      const float da = (c & p.open) ? dalpha : 0.0f;
+      const float drho = -0.5f * da * p.alpha;  // d(o exp(-rho/2))/drho = -alpha/2
+      // 3D branch: rho = u^2 + v^2, z = u T_w.x + v T_w.y + T_w.z, (u, v) = (q_x, q_y) / q_z,
+      // q = dx A + dy B + C.
+      const float gu = p.use3 ? 2.0f * drho * p.u + dz * tw0 : 0.0f;
+      const float gv = p.use3 ? 2.0f * drho * p.v + dz * tw1 : 0.0f;
+      const float dqx = gu * p.inv_qz, dqy = gv * p.inv_qz;
+      const float dqz = -(gu * p.u + gv * p.v) * p.inv_qz;
+      // Low-pass branch: rho = 2 |(x, y) - c|^2, z = T_w.z.
+      const float drho2 = p.use3 ? 0.0f : drho;
+      sA0 += dx * dqx;
+      sA1 += dx * dqy;
+      sA2 += dx * dqz;
+      sB0 += dy * dqx;
+      sB1 += dy * dqy;
+      sB2 += dy * dqz;
+      sC0 += dqx;
+      sC1 += dqy;
+      sC2 += dqz;
+      sW0 += p.use3 ? dz * p.u : 0.0f;
+      sW1 += p.use3 ? dz * p.v : 0.0f;
+      sW2 += dz;
+      sCX += -2.0f * LOWPASS * drho2 * dx;
+      sCY += -2.0f * LOWPASS * drho2 * dy;
+      sO += da * p.gauss;
+      sN0 += w * gn0[q];
+      sN1 += w * gn1[q];
+      sN2 += w * gn2[q];
+    }
+    const float sums[G_F] = {sA0, sA1, sA2, sB0, sB1, sB2, sC0, sC1, sC2, sW0, sW1, sW2, sCX, sCY, sO, sN0, sN1, sN2};
+    for (int k = 0; k < G_F; ++k) out[k] = sums[k];
+    for (int d = 0; d < D; ++d) {
+      const float* MR_RESTRICT gfd = gfeat + d * TILE_PIX;
       float sum = 0.0f;
-      for (int l = 0; l < TILE; ++l) sum += acc[k * TILE + l];
-      out[k] = sum;
+#pragma omp simd reduction(+ : sum)
+      for (int q = q0; q < q1; ++q) sum += wbuf[q] * gfd[q];
+      out[G_F + d] = sum;
     }
-  }
-}
-
-using TileFn = void (*)(const BwdArgs&, int, float*, int32_t*, float*);
-
-TileFn pick(int D) {
-  switch (D) {
-    case 1: return backward_tile<1>;
-    case 2: return backward_tile<2>;
-    case 3: return backward_tile<3>;
-    case 4: return backward_tile<4>;
-    case 5: return backward_tile<5>;
-    case 6: return backward_tile<6>;
-    case 7: return backward_tile<7>;
-    case 8: return backward_tile<8>;
-    default: return backward_tile<0>;
   }
 }
 
@@ -226,18 +220,19 @@ MR_INLINE void cross_add(const double* a, const double* b, double* out) {
 
 namespace mr {
 
-void composite_backward(const Plan& plan, const OutputGrads& go, const InputGrads& gi) {
+void composite_backward(Plan& plan, const OutputGrads& go, const InputGrads& gi) {
   const int D = plan.f.D;
   const int64_t n = plan.n;
   const int tiles = plan.f.tiles_x * plan.f.tiles_y;
   const int gstride = grad_stride(D), stride = packed_stride(D);
-  // Not zero-initialised: every entry's partial is written by its tile (13 MB of memset saved).
-  std::unique_ptr<float[]> partials(new float[(size_t)plan.entry_offsets[plan.M] * gstride]);
-  std::vector<float> tile_bg((size_t)tiles * D);
+  // Kept in the (recycled) plan; every entry's partial is written by its tile, so no clearing.
+  std::vector<float>& partials = plan.partials;
+  std::vector<float>& tile_bg = plan.tile_bg;
+  partials.resize((size_t)plan.entry_offsets[plan.M] * gstride);
+  tile_bg.resize((size_t)tiles * D);
   BwdArgs a;
   a.f = plan.f;
-  a.packed = plan.packed.data();
-  a.boxes = plan.boxes.data();
+  a.packed = plan.packed;
   a.tile_offsets = plan.tile_offsets.data();
   a.tile_list = plan.tile_list.data();
   a.entry_base = plan.entry_base.data();
@@ -250,20 +245,18 @@ void composite_backward(const Plan& plan, const OutputGrads& go, const InputGrad
   a.g_depth = go.depth;
   a.g_median = go.median;
   a.g_distortion = go.distortion;
-  a.partials = partials.get();
+  a.partials = partials.data();
   a.tile_bg = tile_bg.data();
-  const TileFn fn = pick(D);
   StageTimer timer;
 #pragma omp parallel num_threads(plan.nthreads)
   {
-    std::vector<float> scratch((size_t)(B_GF + D) * TILE_PIX);
+    std::vector<float> scratch((size_t)(B_GF + D + 2) * TILE_PIX);
     std::vector<int32_t> iscratch(2 * TILE_PIX);
-    std::vector<float> acc((size_t)gstride * TILE);
     std::vector<float> g(gstride);
 #pragma omp for schedule(dynamic, 1)
-    for (int t = 0; t < tiles; ++t) fn(a, t, scratch.data(), iscratch.data(), acc.data());
-#pragma omp single
-    timer.lap("backward tiles");
+    for (int t = 0; t < tiles; ++t) backward_tile(a, t, scratch.data(), iscratch.data());
+#pragma omp single nowait
+    timer.lap("backward tiles");  // after the loop's barrier; nowait adds none
 
     // Per surfel: sum its entries in tile order, map dL/d(A, B, C) back to the rows of the ray
     // transform (A = T_v x T_w, B = T_w x T_u, C = T_u x T_v; for L = g . (a x b),

@@ -12,9 +12,11 @@
 #if defined(__GNUC__) || defined(__clang__)
 #define MR_INLINE inline __attribute__((always_inline))
 #define MR_RESTRICT __restrict__
+#define MR_PREFETCH(p) __builtin_prefetch(p)
 #else
 #define MR_INLINE inline
 #define MR_RESTRICT
+#define MR_PREFETCH(p) ((void)(p))
 #endif
 
 namespace mr {
@@ -51,9 +53,27 @@ enum : int {
   P_INVZC = 16, // 1 / T_w.z, the inverse centre depth (depth where the low-pass filter wins)
   P_K = 17,     // the scale k of A, B, C
   P_N = 18,     // 3: camera-facing normal
-  P_F = 21,     // D: features
+  P_BOX = 21,   // 4: footprint box x0, y0, x1, y1 (exclusive), as floats (exact below 2^24)
+  P_F = 25,     // D: features
 };
-inline int packed_stride(int D) { return P_F + D; }
+// Records are whole 64-byte lines (and the array 64-byte aligned): tiles visit surfels in depth
+// order, i.e. at random, so each record should cost as few cache lines as possible.
+inline int packed_stride(int D) { return (P_F + D + 15) / 16 * 16; }
+// Entries ahead in a tile list whose records are prefetched (the visits are random in memory).
+constexpr int PREFETCH_AHEAD = 6;
+
+MR_INLINE void prefetch_record(const float* record) {
+  MR_PREFETCH(record);
+  MR_PREFETCH(record + 16);
+}
+
+struct Box {
+  int x0, y0, x1, y1;
+};
+
+MR_INLINE Box record_box(const float* ps) {
+  return {(int)ps[P_BOX], (int)ps[P_BOX + 1], (int)ps[P_BOX + 2], (int)ps[P_BOX + 3]};
+}
 
 // Per-entry gradient partials of the backward pass (one entry = one surfel in one tile).
 enum : int {
@@ -121,9 +141,9 @@ MR_INLINE float exp_nonpositive(float x) {
 // Per-surfel constants, loaded once per (surfel, tile) so that the lane loops see only registers
 // (a conditional load of a loop-invariant address stops GCC vectorising the loop).
 struct SurfConst {
-  float a0, a1, a2;     // A
-  float tw0, tw1, tw2;  // T_w
-  float cx, o, cut, inv_zc;
+  float a0, a1, a2, b0, b1, b2, c0, c1, c2;  // k A, k B, k C
+  float tw0, tw1, tw2;                       // T_w
+  float cx, cy, o, cut, inv_zc;
 };
 
 MR_INLINE SurfConst surf_const(const float* MR_RESTRICT ps) {
@@ -131,54 +151,51 @@ MR_INLINE SurfConst surf_const(const float* MR_RESTRICT ps) {
   sc.a0 = ps[P_A + 0];
   sc.a1 = ps[P_A + 1];
   sc.a2 = ps[P_A + 2];
+  sc.b0 = ps[P_B + 0];
+  sc.b1 = ps[P_B + 1];
+  sc.b2 = ps[P_B + 2];
+  sc.c0 = ps[P_C + 0];
+  sc.c1 = ps[P_C + 1];
+  sc.c2 = ps[P_C + 2];
   sc.tw0 = ps[P_TW + 0];
   sc.tw1 = ps[P_TW + 1];
   sc.tw2 = ps[P_TW + 2];
   sc.cx = ps[P_CX];
+  sc.cy = ps[P_CY];
   sc.o = ps[P_O];
   sc.cut = ps[P_CUT];
   sc.inv_zc = ps[P_INVZC];
   return sc;
 }
 
-// Per (surfel, row) constants: q = dx A + R with R = dy B + C, and the row part of rho_2d.
-struct RowConst {
-  float r0, r1, r2, dy, dy2;
-};
-
-MR_INLINE RowConst row_const(const float* MR_RESTRICT ps, float y) {
-  RowConst rc;
-  rc.dy = y - ps[P_CY];
-  rc.r0 = rc.dy * ps[P_B + 0] + ps[P_C + 0];
-  rc.r1 = rc.dy * ps[P_B + 1] + ps[P_C + 1];
-  rc.r2 = rc.dy * ps[P_B + 2] + ps[P_C + 2];
-  rc.dy2 = LOWPASS * rc.dy * rc.dy;
-  return rc;
-}
-
-// Whether any lane of a tile row can reach rho <= cut, without a division or an exp: rho_2d <= cut
-// or (not grazing and q_xy^2 <= cut q_z^2). A row where no lane passes contributes nothing, so
-// skipping it changes no result; the cut is widened by 1e-3 so that rounding never skips a hit.
-MR_INLINE bool row_may_hit(const SurfConst& sc, const RowConst& rc, float x0) {
+// Whether any pixel of one tile row can reach rho <= cut, without a division or an exp: rho_2d <=
+// cut or (not grazing and q_xy^2 <= cut q_z^2). Used to trim an entry's rows from both ends; a
+// row where no pixel passes contributes nothing, and the cut is widened by 1e-3 so that rounding
+// never trims a hit.
+MR_INLINE bool row_may_hit(const SurfConst& sc, float x0, float y) {
   const float cut = sc.cut * 1.001f;
+  const float dy = y - sc.cy;
+  const float r0 = dy * sc.b0 + sc.c0, r1 = dy * sc.b1 + sc.c1, r2 = dy * sc.b2 + sc.c2;
+  const float dy2 = LOWPASS * dy * dy;
   int any = 0;
 #pragma omp simd reduction(| : any)
   for (int l = 0; l < TILE; ++l) {
     const float dx = (x0 + (float)l) - sc.cx;
-    const float qx = dx * sc.a0 + rc.r0;
-    const float qy = dx * sc.a1 + rc.r1;
-    const float qz = dx * sc.a2 + rc.r2;
+    const float qx = dx * sc.a0 + r0;
+    const float qy = dx * sc.a1 + r1;
+    const float qz = dx * sc.a2 + r2;
     const float qxy2 = qx * qx + qy * qy, qz2 = qz * qz;
     const bool in3 = (qxy2 < PARALLEL_RATIO * qz2) & (qxy2 <= cut * qz2);
-    const bool in2 = LOWPASS * dx * dx + rc.dy2 <= cut;
+    const bool in2 = LOWPASS * dx * dx + dy2 <= cut;
     any |= (in3 | in2) ? 1 : 0;
   }
   return any != 0;
 }
 
-// Everything the forward and backward passes need of one pixel-surfel pair. Forward and backward
-// call this same function so that they agree bit for bit on which pairs contribute (the backward
-// pass recovers transmittance by dividing through the same alphas).
+// Everything the forward and backward passes need of one pixel-surfel pair, the pixel given by
+// its offset (dx, dy) from the projected centre. Forward and backward call this same function in
+// the same loop shape so that they agree bit for bit on which pairs contribute (the backward pass
+// recovers transmittance by dividing through the same alphas).
 struct Pair {
   float alpha;  // min(0.99, o G)
   float gauss;  // G = exp(-rho / 2)
@@ -186,21 +203,19 @@ struct Pair {
   float inv_z;  // 1 / z
   float u, v;   // splat coordinates (valid where use3)
   float inv_qz; // 1 / q_z (valid where use3)
-  float dx;     // x - c_x
   bool use3;    // rho_3d <= rho_2d (and the ray is not grazing)
   bool hit;     // alpha >= 1/255 and z >= near
   bool open;    // o G < 0.99
 };
 
-MR_INLINE Pair eval_pair(const SurfConst& sc, const RowConst& rc, float x, float near_plane) {
+MR_INLINE Pair eval_pair(const SurfConst& sc, float dx, float dy, float near_plane) {
   Pair p;
-  p.dx = x - sc.cx;
-  const float qx = p.dx * sc.a0 + rc.r0;
-  const float qy = p.dx * sc.a1 + rc.r1;
-  const float qz = p.dx * sc.a2 + rc.r2;
+  const float qx = dx * sc.a0 + (dy * sc.b0 + sc.c0);
+  const float qy = dx * sc.a1 + (dy * sc.b1 + sc.c1);
+  const float qz = dx * sc.a2 + (dy * sc.b2 + sc.c2);
   const float qxy2 = qx * qx + qy * qy;
   const float qz2 = qz * qz;
-  const float rho2 = LOWPASS * p.dx * p.dx + rc.dy2;
+  const float rho2 = LOWPASS * (dx * dx + dy * dy);
   // Grazing rays (q_xy^2 >= 1e4 q_z^2, which includes q = 0) have rho_3d = +inf: the low-pass
   // filter decides. Otherwise rho_3d <= rho_2d  <=>  q_xy^2 <= rho_2d q_z^2, without a division.
   const bool grazing = qxy2 >= PARALLEL_RATIO * qz2;
@@ -225,9 +240,17 @@ MR_INLINE Pair eval_pair(const SurfConst& sc, const RowConst& rc, float x, float
   p.open = a < ALPHA_MAX;  // the clamp is not active: alpha has a gradient
   p.alpha = p.open ? a : ALPHA_MAX;
   const bool pre = rho <= sc.cut;
-  // min(a, 0.99) >= 1/255 iff a >= 1/255. Bitwise, not short-circuit: selects between booleans defeat GCC's vectoriser.
+  // min(a, 0.99) >= 1/255 iff a >= 1/255. Bitwise, not short-circuit: selects between booleans
+  // defeat GCC's vectoriser.
   p.hit = pre & (a >= ALPHA_MIN) & (!p.use3 | front) & (p.z >= near_plane);
   return p;
+}
+
+// The rows [r_lo, r_hi) of a tile (origin x0, y0) that surfel sc may reach: the box rows trimmed
+// from both ends by row_may_hit. Empty when r_lo >= r_hi.
+MR_INLINE void trim_rows(const SurfConst& sc, int x0, int y0, int& r_lo, int& r_hi) {
+  while (r_lo < r_hi && !row_may_hit(sc, (float)x0, (float)(y0 + r_lo))) ++r_lo;
+  while (r_hi > r_lo && !row_may_hit(sc, (float)x0, (float)(y0 + r_hi - 1))) --r_hi;
 }
 
 }  // namespace mr

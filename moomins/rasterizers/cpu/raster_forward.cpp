@@ -15,7 +15,6 @@ namespace {
 struct FwdArgs {
   Frame f;
   const float* packed;
-  const int32_t* boxes;
   const int64_t* tile_offsets;
   const int32_t* tile_list;
   const float* background;
@@ -46,80 +45,72 @@ int64_t forward_tile(const FwdArgs& a, int tile, float* scratch, int32_t* iscrat
   std::fill(plane[F_T], plane[F_T] + TILE_PIX, 1.0f);
   std::fill(last, last + 2 * TILE_PIX, -1);
   // Lanes right of the image and rows below it start finished, so they never contribute.
-  int row_alive[TILE];
-  for (int r = 0; r < TILE; ++r) {
-    row_alive[r] = r < nrows ? ncols : 0;
+  for (int r = 0; r < TILE; ++r)
     for (int l = 0; l < TILE; ++l) plane[F_DONE][r * TILE + l] = (r < nrows && l < ncols) ? 0.0f : 1.0f;
-  }
   int alive = ncols * nrows;
   int64_t pairs = 0;
 
+  float* MR_RESTRICT T = plane[F_T];
+  float* MR_RESTRICT done = plane[F_DONE];
+  float* MR_RESTRICT acc_a = plane[F_A];
+  float* MR_RESTRICT acc_n0 = plane[F_N0];
+  float* MR_RESTRICT acc_n1 = plane[F_N1];
+  float* MR_RESTRICT acc_n2 = plane[F_N2];
+  float* MR_RESTRICT acc_z = plane[F_Z];
+  float* MR_RESTRICT med = plane[F_MED];
+  float* MR_RESTRICT b1 = plane[F_B1];
+  float* MR_RESTRICT b2 = plane[F_B2];
+  float* MR_RESTRICT dist = plane[F_DIST];
   const int64_t begin = a.tile_offsets[tile], end = a.tile_offsets[tile + 1];
   for (int64_t jj = begin; jj < end && alive > 0; ++jj) {
     const int32_t j = (int32_t)(jj - begin);
+    if (jj + PREFETCH_AHEAD < end) prefetch_record(a.packed + (int64_t)a.tile_list[jj + PREFETCH_AHEAD] * stride);
     const int32_t s = a.tile_list[jj];
     const float* MR_RESTRICT ps = a.packed + (int64_t)s * stride;
-    const int32_t* box = a.boxes + 4 * (int64_t)s;
-    // Only the rows the footprint box reaches.
-    const int r_lo = std::max(box[1], y0) - y0, r_hi = std::min(box[3], y0 + nrows) - y0;
+    const Box box = record_box(ps);
+    const SurfConst sc = surf_const(ps);
+    // The rows the footprint box reaches, trimmed to those the footprint may hit in this tile.
+    int r_lo = std::max(box.y0, y0) - y0, r_hi = std::min(box.y1, y0 + nrows) - y0;
+    trim_rows(sc, x0, y0, r_lo, r_hi);
+    if (r_lo >= r_hi) continue;
     const float n0 = ps[P_N], n1 = ps[P_N + 1], n2 = ps[P_N + 2];
     const float* MR_RESTRICT fs = ps + P_F;
-    const SurfConst sc = surf_const(ps);
-    for (int r = r_lo; r < r_hi; ++r) {
-      if (row_alive[r] == 0) continue;
-      const RowConst rc = row_const(ps, (float)(y0 + r));
-      if (!row_may_hit(sc, rc, (float)x0)) continue;
-      const int o = r * TILE;
-      float* MR_RESTRICT T = plane[F_T] + o;
-      float* MR_RESTRICT done = plane[F_DONE] + o;
-      float* MR_RESTRICT acc_a = plane[F_A] + o;
-      float* MR_RESTRICT acc_n0 = plane[F_N0] + o;
-      float* MR_RESTRICT acc_n1 = plane[F_N1] + o;
-      float* MR_RESTRICT acc_n2 = plane[F_N2] + o;
-      float* MR_RESTRICT acc_z = plane[F_Z] + o;
-      float* MR_RESTRICT med = plane[F_MED] + o;
-      float* MR_RESTRICT b1 = plane[F_B1] + o;
-      float* MR_RESTRICT b2 = plane[F_B2] + o;
-      float* MR_RESTRICT dist = plane[F_DIST] + o;
-      float* MR_RESTRICT fr = feat + o;
-      int32_t* MR_RESTRICT last_r = last + o;
-      int32_t* MR_RESTRICT medi_r = medi + o;
-      int stops = 0, evals = 0;
+    const float fx0 = (float)x0 - sc.cx, fy0 = (float)y0 - sc.cy;
+    int stops = 0, evals = 0;
+    // One SIMD loop over every pixel of those rows: independent iterations, constants hoisted.
 #pragma omp simd reduction(+ : stops, evals)
-      for (int l = 0; l < TILE; ++l) {
-        const Pair p = eval_pair(sc, rc, (float)(x0 + l), near_plane);
-        const bool live = done[l] == 0.0f;
-        evals += live ? 1 : 0;
-        const bool hit = live & p.hit;
-        const float Tp = T[l];
-        const float Tn = Tp * (1.0f - p.alpha);
-        const bool stop = hit & (Tn < T_STOP);
-        const bool take = hit & !stop;
-        stops += stop ? 1 : 0;
-        done[l] = stop ? 1.0f : done[l];
-        const float w = take ? p.alpha * Tp : 0.0f;
-        const float m = take ? m_coef * (1.0f - near_plane * p.inv_z) : 0.0f;
-        const float z = take ? p.z : 0.0f;
-        // One-pass distortion (2DGS): w_k (m_k^2 A + B2 - 2 m_k B1) with the sums before k.
-        dist[l] += w * (m * m * acc_a[l] + b2[l] - 2.0f * m * b1[l]);
-        acc_a[l] += w;
-        b1[l] += w * m;
-        b2[l] += w * m * m;
-        const bool is_med = take & (Tp > MEDIAN_T);
-        med[l] = is_med ? z : med[l];
-        medi_r[l] = is_med ? j : medi_r[l];
-        last_r[l] = take ? j : last_r[l];
-        acc_n0[l] += w * n0;
-        acc_n1[l] += w * n1;
-        acc_n2[l] += w * n2;
-        acc_z[l] += w * z;
-        T[l] = take ? Tn : Tp;
-        for (int d = 0; d < D; ++d) fr[d * TILE_PIX + l] += w * fs[d];
-      }
-      pairs += evals;
-      row_alive[r] -= stops;
-      alive -= stops;
+    for (int q = r_lo * TILE; q < r_hi * TILE; ++q) {
+      const Pair p = eval_pair(sc, fx0 + (float)(q & (TILE - 1)), fy0 + (float)(q / TILE), near_plane);
+      const bool live = done[q] == 0.0f;
+      evals += live ? 1 : 0;
+      const bool hit = live & p.hit;
+      const float Tp = T[q];
+      const float Tn = Tp * (1.0f - p.alpha);
+      const bool stop = hit & (Tn < T_STOP);
+      const bool take = hit & !stop;
+      stops += stop ? 1 : 0;
+      done[q] = stop ? 1.0f : done[q];
+      const float w = take ? p.alpha * Tp : 0.0f;
+      const float m = take ? m_coef * (1.0f - near_plane * p.inv_z) : 0.0f;
+      const float z = take ? p.z : 0.0f;
+      // One-pass distortion (2DGS): w_k (m_k^2 A + B2 - 2 m_k B1) with the sums before k.
+      dist[q] += w * (m * m * acc_a[q] + b2[q] - 2.0f * m * b1[q]);
+      acc_a[q] += w;
+      b1[q] += w * m;
+      b2[q] += w * m * m;
+      const bool is_med = take & (Tp > MEDIAN_T);
+      med[q] = is_med ? z : med[q];
+      medi[q] = is_med ? j : medi[q];
+      last[q] = take ? j : last[q];
+      acc_n0[q] += w * n0;
+      acc_n1[q] += w * n1;
+      acc_n2[q] += w * n2;
+      acc_z[q] += w * z;
+      T[q] = take ? Tn : Tp;
+      for (int d = 0; d < D; ++d) feat[d * TILE_PIX + q] += w * fs[d];
     }
+    pairs += evals;
+    alive -= stops;
   }
 
   // Write back the tile.
@@ -182,8 +173,7 @@ int64_t composite_forward(Plan& plan, float* out_features, float* out_alpha, flo
   plan.state_i.resize(pixels * SI_COUNT);
   FwdArgs a;
   a.f = plan.f;
-  a.packed = plan.packed.data();
-  a.boxes = plan.boxes.data();
+  a.packed = plan.packed;
   a.tile_offsets = plan.tile_offsets.data();
   a.tile_list = plan.tile_list.data();
   a.background = plan.background.data();

@@ -52,8 +52,8 @@ struct Plan {
   // Compositing order and bins (n visible surfels, index s in compositing order).
   std::vector<int64_t> sel;             // n: original index of the s-th surfel
   std::vector<int64_t> rank;            // M: s of a visible surfel i (undefined for the others)
-  std::vector<float> packed;            // n x packed_stride(D)
-  std::vector<int32_t> boxes;           // n x 4: bboxes of the s-th surfel (for locality)
+  std::vector<float> packed_storage;    // backs `packed` (64-byte aligned inside it)
+  float* packed = nullptr;              // n x packed_stride(D)
   // Entries (one surfel in one tile) are numbered by original index, surfel-major: surfel i owns
   // [entry_offsets[i], entry_offsets[i+1]), one per tile of its box in row-major tile order.
   // The backward pass sums each surfel's partials in that fixed order (thread-count independent)
@@ -68,7 +68,17 @@ struct Plan {
   std::vector<float> state_f;     // pixels x SF_COUNT
   std::vector<int32_t> state_i;   // pixels x SI_COUNT
   int64_t n_pairs = 0;
+
+  // Scratch of the backward pass, kept with the plan so that its capacity is reused.
+  std::vector<float> partials;  // entries x grad_stride(D)
+  std::vector<float> tile_bg;   // tiles x D
 };
+
+// Plans are recycled (raster_api.cpp): every vector above keeps its capacity from one call to the
+// next, so a training loop does not page-fault ~50 MB of fresh memory in at every step.
+Plan* acquire_plan();
+void release_plan(Plan* plan);
+void clear_pool();
 
 // raster_project.cpp
 void project_all(Plan& plan, const float* opacities);
@@ -91,11 +101,11 @@ struct OutputGrads {
 struct InputGrads {
   float *means, *quats, *scales, *opacities, *features, *background, *means2d;
 };
-void composite_backward(const Plan& plan, const OutputGrads& go, const InputGrads& gi);
+void composite_backward(Plan& plan, const OutputGrads& go, const InputGrads& gi);
 
 // Surfel s's entry for tile (tx, ty), box its footprint box.
-MR_INLINE int64_t entry_index(const int64_t* entry_base, const int32_t* box, int64_t s, int tx, int ty) {
-  const int tx0 = box[0] / TILE, ty0 = box[1] / TILE, tx1 = (box[2] - 1) / TILE;
+MR_INLINE int64_t entry_index(const int64_t* entry_base, const Box& box, int64_t s, int tx, int ty) {
+  const int tx0 = box.x0 / TILE, ty0 = box.y0 / TILE, tx1 = (box.x1 - 1) / TILE;
   return entry_base[s] + (int64_t)(ty - ty0) * (tx1 - tx0 + 1) + (tx - tx0);
 }
 

@@ -17,6 +17,10 @@ MR_INLINE TileRange tile_range(const int32_t* box) {
   return {box[0] / TILE, box[1] / TILE, (box[2] - 1) / TILE, (box[3] - 1) / TILE};
 }
 
+MR_INLINE TileRange tile_range(const Box& b) {
+  return {b.x0 / TILE, b.y0 / TILE, (b.x1 - 1) / TILE, (b.y1 - 1) / TILE};
+}
+
 }  // namespace
 
 void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
@@ -24,10 +28,22 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
   const int D = plan.f.D;
   const int stride = packed_stride(D);
   const int tiles = plan.f.tiles_x * plan.f.tiles_y;
-  plan.packed.resize((size_t)n * stride);
-  plan.boxes.resize(4 * n);
+  plan.packed_storage.resize((size_t)n * stride + 16);  // every used float is written below
+  const uintptr_t base = reinterpret_cast<uintptr_t>(plan.packed_storage.data());
+  plan.packed = plan.packed_storage.data() + ((64 - base % 64) % 64) / sizeof(float);
   plan.rank.resize(plan.M);
   for (int64_t s = 0; s < n; ++s) plan.rank[plan.sel[s]] = s;
+  plan.entry_offsets.resize(plan.M + 1);
+  plan.entry_offsets[0] = 0;
+  for (int64_t i = 0; i < plan.M; ++i) {
+    int64_t count = 0;
+    if (plan.visible[i]) {
+      const TileRange r = tile_range(&plan.bboxes[4 * i]);
+      count = (int64_t)(r.tx1 - r.tx0 + 1) * (r.ty1 - r.ty0 + 1);
+    }
+    plan.entry_offsets[i + 1] = plan.entry_offsets[i] + count;
+  }
+  plan.entry_base.resize(n);
 
   // In index order, scattering to compositing order: the reads (a dozen arrays) stay
   // sequential and only the packed record is written at a random place.
@@ -35,6 +51,7 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
   for (int64_t i = 0; i < plan.M; ++i) {
     if (!plan.visible[i]) continue;
     const int64_t s = plan.rank[i];
+    plan.entry_base[s] = plan.entry_offsets[i];
     const float* tw = &plan.rt[9 * i + 6];
     float* ps = &plan.packed[s * stride];
     for (int c = 0; c < 9; ++c) ps[P_A + c] = plan.planes[9 * i + c];
@@ -48,25 +65,14 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
     ps[P_INVZC] = 1.0f / tw[2];
     for (int c = 0; c < 3; ++c) ps[P_N + c] = plan.normals[3 * i + c];
     for (int d = 0; d < D; ++d) ps[P_F + d] = features[(int64_t)D * i + d];
-    for (int c = 0; c < 4; ++c) plan.boxes[4 * s + c] = plan.bboxes[4 * i + c];
+    for (int c = 0; c < 4; ++c) ps[P_BOX + c] = (float)plan.bboxes[4 * i + c];
   }
 
   // A stable counting sort of the entries by tile: each tile lists its surfels in compositing
   // order. Serial and O(entries): cheaper than any parallel scheme at these sizes.
-  plan.entry_offsets.assign(plan.M + 1, 0);
-  for (int64_t i = 0; i < plan.M; ++i) {
-    int64_t count = 0;
-    if (plan.visible[i]) {
-      const TileRange r = tile_range(&plan.bboxes[4 * i]);
-      count = (int64_t)(r.tx1 - r.tx0 + 1) * (r.ty1 - r.ty0 + 1);
-    }
-    plan.entry_offsets[i + 1] = plan.entry_offsets[i] + count;
-  }
-  plan.entry_base.resize(n);
   std::vector<int64_t> counts((size_t)tiles + 1, 0);
   for (int64_t s = 0; s < n; ++s) {
-    plan.entry_base[s] = plan.entry_offsets[plan.sel[s]];
-    const TileRange r = tile_range(&plan.boxes[4 * s]);
+    const TileRange r = tile_range(record_box(plan.packed + s * stride));
     for (int ty = r.ty0; ty <= r.ty1; ++ty)
       for (int tx = r.tx0; tx <= r.tx1; ++tx) counts[(size_t)ty * plan.f.tiles_x + tx + 1] += 1;
   }
@@ -74,7 +80,7 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
   plan.tile_offsets = counts;
   plan.tile_list.resize(counts[tiles]);
   for (int64_t s = 0; s < n; ++s) {
-    const TileRange r = tile_range(&plan.boxes[4 * s]);
+    const TileRange r = tile_range(record_box(plan.packed + s * stride));
     for (int ty = r.ty0; ty <= r.ty1; ++ty)
       for (int tx = r.tx0; tx <= r.tx1; ++tx) plan.tile_list[counts[(size_t)ty * plan.f.tiles_x + tx]++] = (int32_t)s;
   }

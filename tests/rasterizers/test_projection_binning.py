@@ -1,0 +1,124 @@
+"""Shared projection and the torch backend's tile binning against brute-force per-pair tests."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from moomins.rasterizers.base import ndc_from_pixels
+from moomins.rasterizers.projection import project_surfels
+from moomins.rasterizers.torch_binning import bin_surfels, repeat_index
+from tests.rasterizers import scenes
+from tests.rasterizers.dense_reference import _rotation
+
+FAMILIES = sorted(scenes.FAMILIES)
+
+
+def contributing_pairs(scene: scenes.Scene) -> torch.Tensor:
+    """(M, H, W) bool: pair (surfel, pixel) has alpha >= 1/255 and depth >= near (the contract's
+    definitions, written out per surfel in float64, independent of the code under test)."""
+    s = scene.to(torch.float64)
+    rot = _rotation(s.quats)
+    ys, xs = torch.meshgrid(torch.arange(s.height, dtype=torch.float64),
+                            torch.arange(s.width, dtype=torch.float64), indexing="ij")
+    out = torch.zeros(s.n, s.height, s.width, dtype=torch.bool)
+    for i in range(s.n):
+        p = s.means[i]
+        if not (s.near < float(p[2]) < s.far) or float(s.opacities[i]) <= 1 / 255:
+            continue
+        m = s.K @ torch.stack([s.scales[i, 0] * rot[i, :, 0], s.scales[i, 1] * rot[i, :, 1], p], 1)
+        hu = xs[..., None] * m[2] - m[0]
+        hv = ys[..., None] * m[2] - m[1]
+        q = torch.linalg.cross(hu, hv, dim=-1)
+        grazing = q[..., 0] ** 2 + q[..., 1] ** 2 >= 1e4 * q[..., 2] ** 2
+        qz = torch.where(grazing, torch.ones_like(q[..., 2]), q[..., 2])
+        u, v = q[..., 0] / qz, q[..., 1] / qz
+        rho3 = torch.where(grazing, torch.full_like(u, float("inf")), u * u + v * v)
+        c = m[:2, 2] / m[2, 2]
+        rho2 = 2 * ((xs - c[0]) ** 2 + (ys - c[1]) ** 2)
+        use3 = rho3 <= rho2
+        depth = torch.where(use3, torch.where(grazing, m[2, 2], u * m[2, 0] + v * m[2, 1] + m[2, 2]), m[2, 2])
+        alpha = (s.opacities[i] * torch.exp(-0.5 * torch.where(use3, rho3, rho2))).clamp_max(0.99)
+        out[i] = (alpha >= 1 / 255) & (depth >= s.near)
+    return out
+
+
+def _project(scene: scenes.Scene):
+    return project_surfels(scene.means, scene.quats, scene.scales, scene.opacities, scene.K,
+                           scene.width, scene.height, scene.near, scene.far)
+
+
+@pytest.mark.parametrize("family", FAMILIES)
+def test_footprint_boxes_and_visibility_cover_every_contributing_pair(family: str) -> None:
+    scene = scenes.FAMILIES[family](2)
+    proj = _project(scene)
+    pairs = contributing_pairs(scene)
+    assert bool(pairs.any())
+    for i in range(scene.n):
+        if not bool(pairs[i].any()):
+            continue
+        assert bool(proj.visible[i]), i
+        ys, xs = torch.nonzero(pairs[i], as_tuple=True)
+        x0, y0, x1, y1 = proj.bboxes[i].tolist()
+        assert x0 <= int(xs.min()) and int(xs.max()) < x1 and y0 <= int(ys.min()) and int(ys.max()) < y1, i
+
+
+@pytest.mark.parametrize("tile", [2, 4, 5])
+@pytest.mark.parametrize("family", FAMILIES)
+def test_tile_lists_hold_every_contributing_pair_in_compositing_order(family: str, tile: int) -> None:
+    scene = scenes.FAMILIES[family](2)
+    proj = _project(scene)
+    bins = bin_surfels(proj, scene.width, scene.height, tile)
+    pairs = contributing_pairs(scene)
+    depth = scene.means[:, 2]
+    for tid in range(bins.tiles_x * bins.tiles_y):
+        lst = bins.surfel_ids[bins.offsets[tid]: bins.offsets[tid] + bins.counts[tid]].tolist()
+        assert len(set(lst)) == len(lst)
+        keys = [(float(depth[i]), i) for i in lst]
+        assert keys == sorted(keys), "list not in ascending centre depth, ties by index"
+        ty, tx = divmod(tid, bins.tiles_x)
+        needed = pairs[:, ty * tile:(ty + 1) * tile, tx * tile:(tx + 1) * tile].flatten(1).any(1)
+        missing = set(torch.nonzero(needed).squeeze(1).tolist()) - set(lst)
+        assert not missing, (tid, missing)
+
+
+def test_binning_is_tighter_than_the_box() -> None:
+    """A round footprint skips the corner tiles of its box (rows are solved exactly)."""
+    scene = scenes.fronto_parallel(width=40, height=40, focal=20.0, depth=2.0, sigma=0.7, opacity=1.0)
+    proj = _project(scene)
+    bins = bin_surfels(proj, scene.width, scene.height, 4)
+    x0, y0, x1, y1 = proj.bboxes[0].tolist()
+    box_tiles = ((x1 - 1) // 4 - x0 // 4 + 1) * ((y1 - 1) // 4 - y0 // 4 + 1)
+    pairs = contributing_pairs(scene)[0]
+    needed = pairs.reshape(10, 4, 10, 4).any(3).any(1).sum()
+    assert int(needed) <= bins.n_entries < box_tiles
+
+
+def test_repeat_index_matches_repeat_interleave() -> None:
+    lengths = torch.tensor([0, 3, 0, 0, 1, 2, 0])
+    expected = torch.repeat_interleave(torch.arange(lengths.shape[0]), lengths)
+    assert torch.equal(repeat_index(lengths), expected)
+    assert repeat_index(torch.zeros(3, dtype=torch.int64)).numel() == 0
+
+
+def test_projection_conventions() -> None:
+    scene = scenes.mixed(1)
+    proj = _project(scene)
+    centres = (scene.means @ scene.K.T)[:, :2] / scene.means[:, 2:3]
+    assert torch.allclose(proj.centers, centres, rtol=0, atol=1e-12)
+    assert torch.allclose(proj.means2d, ndc_from_pixels(centres, scene.width, scene.height), atol=1e-12)
+    # The means2d shift is zero-valued: ray transforms are K [s_u t_u, s_v t_v, p] exactly.
+    rot = _rotation(scene.quats)
+    m = scene.K @ torch.stack([scene.scales[:, :1] * rot[:, :, 0], scene.scales[:, 1:] * rot[:, :, 1], scene.means], -1)
+    assert torch.allclose(proj.ray_transforms, m, atol=1e-12)
+    # Normals are unit, the third rotation column up to sign, and face the camera.
+    assert torch.allclose(proj.normals.norm(dim=-1), torch.ones(scene.n, dtype=torch.float64))
+    assert bool(((proj.normals * scene.means).sum(-1) <= 0).all())
+    assert torch.allclose((proj.normals * rot[:, :, 2]).sum(-1).abs(), torch.ones(scene.n, dtype=torch.float64))
+    # Order: ascending centre depth, ties by lower index.
+    tied = scene.means.clone()
+    tied[3, 2] = tied[7, 2]
+    order = project_surfels(tied, scene.quats, scene.scales, scene.opacities, scene.K,
+                            scene.width, scene.height, scene.near, scene.far).order.tolist()
+    assert order.index(3) < order.index(7)
+    assert [float(tied[i, 2]) for i in order] == sorted(float(z) for z in tied[:, 2])

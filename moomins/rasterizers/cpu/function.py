@@ -113,14 +113,15 @@ class CompositeFunction(torch.autograd.Function):
         M, D = plan.M, plan.D
         f32 = torch.float32
         g_out = [g.to(f32).contiguous() for g in grads]
+        # Every row is written by the library (zeros for surfels that are not visible).
         g_in = (
-            torch.zeros(M, 3, dtype=f32),
-            torch.zeros(M, 4, dtype=f32),
-            torch.zeros(M, 2, dtype=f32),
-            torch.zeros(M, dtype=f32),
-            torch.zeros(M, D, dtype=f32),
-            torch.zeros(D, dtype=f32),
-            torch.zeros(M, 2, dtype=f32),
+            torch.empty(M, 3, dtype=f32),
+            torch.empty(M, 4, dtype=f32),
+            torch.empty(M, 2, dtype=f32),
+            torch.empty(M, dtype=f32),
+            torch.empty(M, D, dtype=f32),
+            torch.empty(D, dtype=f32),
+            torch.empty(M, 2, dtype=f32),
         )
         status = plan.lib.mr_plan_backward(plan.handle, *(t.data_ptr() for t in g_out), *(t.data_ptr() for t in g_in))
         if status != 0:

@@ -136,8 +136,8 @@ int mr_plan_forward(void* handle, float* out_features, float* out_alpha, float* 
   }
 }
 
-// Output gradients in (images as the forward pass wrote them), input gradients out; the
-// per-surfel outputs must be zero on entry (only visible surfels' rows are written).
+// Output gradients in (images as the forward pass wrote them), input gradients out (every row
+// written, zeros for surfels that are not visible).
 int mr_plan_backward(void* handle, const float* g_features, const float* g_alpha,
                      const float* g_normal, const float* g_depth, const float* g_median,
                      const float* g_distortion, float* means, float* quats, float* scales,

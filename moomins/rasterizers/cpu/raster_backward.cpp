@@ -28,6 +28,7 @@ struct BwdArgs {
   const float *g_features, *g_alpha, *g_normal, *g_depth, *g_median, *g_distortion;
   float* partials;     // entries x grad_stride(D)
   float* tile_bg;      // tiles x D
+  const uint8_t* entry_rows;
 };
 
 // Scratch planes of one tile.
@@ -35,10 +36,12 @@ enum : int {
   B_T, B_S, B_A, B_DEPTH, B_B1, B_B2, B_GAL, B_GDA, B_GMED, B_GDIST, B_GN0, B_GN1, B_GN2, B_GF
 };
 
-// Scratch of one tile: the planes above (B_GF + D of them), then fdot and w (2 more).
-void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch) {
+// Scratch of one tile: the planes above (B_GF + D of them); acc: grad_stride(D) x TILE per-lane
+// sums of the current entry (horizontally summed once per entry).
+template <int DT>
+void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch, float* acc) {
   const Frame& f = a.f;
-  const int D = f.D;
+  const int D = DT > 0 ? DT : f.D;
   const int stride = packed_stride(D), gstride = grad_stride(D);
   const int tx = tile % f.tiles_x, ty = tile / f.tiles_x;
   const int x0 = tx * TILE, y0 = ty * TILE;
@@ -48,11 +51,9 @@ void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch
   float* plane[B_GF];
   for (int k = 0; k < B_GF; ++k) plane[k] = scratch + k * TILE_PIX;
   float* MR_RESTRICT gfeat = scratch + B_GF * TILE_PIX;
-  float* MR_RESTRICT fdot = gfeat + D * TILE_PIX;  // f_k . dL/dF per pixel of the current entry
-  float* MR_RESTRICT wbuf = fdot + TILE_PIX;       // w_k per pixel of the current entry
   int32_t* MR_RESTRICT last = iscratch;
   int32_t* MR_RESTRICT medi = iscratch + TILE_PIX;
-  std::fill(scratch, scratch + (B_GF + D + 2) * TILE_PIX, 0.0f);
+  std::fill(scratch, scratch + (B_GF + D) * TILE_PIX, 0.0f);
   std::fill(last, last + 2 * TILE_PIX, -1);
 
   float* bg_part = a.tile_bg + (int64_t)tile * D;
@@ -123,90 +124,101 @@ void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch
     const float* MR_RESTRICT ps = a.packed + (int64_t)s * stride;
     const Box box = record_box(ps);
     float* out = a.partials + entry_index(a.entry_base, box, s, tx, ty) * gstride;
-    const SurfConst sc = surf_const(ps);
-    // The box rows, trimmed to rows with a pixel this far down its list and a possible hit.
-    int r_lo = std::max(box.y0, y0) - y0, r_hi = std::min(box.y1, y0 + nrows) - y0;
+    // The rows the forward pass kept for this entry, trimmed to rows with a pixel this far down
+    // its list.
+    int r_lo = a.entry_rows[2 * (begin + j)], r_hi = a.entry_rows[2 * (begin + j) + 1];
     while (r_lo < r_hi && row_last[r_lo] < j) ++r_lo;
     while (r_hi > r_lo && row_last[r_hi - 1] < j) --r_hi;
-    trim_rows(sc, x0, y0, r_lo, r_hi);
     if (r_lo >= r_hi) {
       std::fill(out, out + gstride, 0.0f);
       continue;
     }
-    const int q0 = r_lo * TILE, q1 = r_hi * TILE;
+    const SurfConst sc = surf_const(ps);
     const float n0 = ps[P_N], n1 = ps[P_N + 1], n2 = ps[P_N + 2];
     const float tw0 = sc.tw0, tw1 = sc.tw1;
     const float* MR_RESTRICT fs = ps + P_F;
     const float fx0 = (float)x0 - sc.cx, fy0 = (float)y0 - sc.cy;
-    // f_k . dL/dF outside the main loop, so that the main loop does not depend on D.
-    for (int q = q0; q < q1; ++q) fdot[q] = 0.0f;
-    for (int d = 0; d < D; ++d) {
-      const float fd = fs[d];
-      const float* MR_RESTRICT gfd = gfeat + d * TILE_PIX;
+    std::fill(acc, acc + gstride * TILE, 0.0f);
+    for (int r = r_lo; r < r_hi; ++r) {
+      if (row_last[r] < j) continue;
+      const float dy = fy0 + (float)r;
+      const int o = r * TILE;
 #pragma omp simd
-      for (int q = q0; q < q1; ++q) fdot[q] += fd * gfd[q];
+      for (int l = 0; l < TILE; ++l) {
+        const int q = o + l;
+        const float dx = fx0 + (float)l;
+        const Pair p = eval_pair(sc, dx, dy, near_plane);
+        const bool c = p.hit & (j <= last[q]);
+        const float inv_one_m = 1.0f / (1.0f - p.alpha);
+        const float Tk = T[q] * inv_one_m;
+        const float w = c ? p.alpha * Tk : 0.0f;
+        const float m = m_coef * (1.0f - near_plane * p.inv_z);
+        float g = gal[q] + n0 * gn0[q] + n1 * gn1[q] + n2 * gn2[q] + gda[q] * (p.z - depth[q]) +
+                  gdist[q] * (m * m * acc_a[q] - 2.0f * m * b1[q] + b2[q]);
+        for (int d = 0; d < D; ++d) g += fs[d] * gfeat[d * TILE_PIX + q];
+        const float dalpha = Tk * g - S[q] * inv_one_m;
+        S[q] = c ? S[q] + g * w : S[q];
+        T[q] = c ? Tk : T[q];
+        // Distortion: dD/dm_k = 2 w_k (m_k A - B1); dm/dz = m_coef near / z^2.
+        const float dmdz = m_coef * near_plane * p.inv_z * p.inv_z;
+        float dz = w * gda[q] + gdist[q] * 2.0f * w * (m * acc_a[q] - b1[q]) * dmdz;
+        dz += (c & (medi[q] == j)) ? gmed[q] : 0.0f;
+        dz = c ? dz : 0.0f;
+        // alpha = min(0.99, o G): no gradient where the clamp holds.
+        const float da = (c & p.open) ? dalpha : 0.0f;
+        const float drho = -0.5f * da * p.alpha;  // d(o exp(-rho/2))/drho = -alpha/2
+        // 3D branch: rho = u^2 + v^2, z = u T_w.x + v T_w.y + T_w.z, (u, v) = (q_x, q_y) / q_z,
+        // q = dx A + dy B + C.
+        const float gu = p.use3 ? 2.0f * drho * p.u + dz * tw0 : 0.0f;
+        const float gv = p.use3 ? 2.0f * drho * p.v + dz * tw1 : 0.0f;
+        const float dqx = gu * p.inv_qz, dqy = gv * p.inv_qz;
+        const float dqz = -(gu * p.u + gv * p.v) * p.inv_qz;
+        // Low-pass branch: rho = 2 |(x, y) - c|^2, z = T_w.z.
+        const float drho2 = p.use3 ? 0.0f : drho;
+        float* MR_RESTRICT ac = acc + l;
+        ac[(G_A + 0) * TILE] += dx * dqx;
+        ac[(G_A + 1) * TILE] += dx * dqy;
+        ac[(G_A + 2) * TILE] += dx * dqz;
+        ac[(G_B + 0) * TILE] += dy * dqx;
+        ac[(G_B + 1) * TILE] += dy * dqy;
+        ac[(G_B + 2) * TILE] += dy * dqz;
+        ac[(G_C + 0) * TILE] += dqx;
+        ac[(G_C + 1) * TILE] += dqy;
+        ac[(G_C + 2) * TILE] += dqz;
+        ac[(G_TW + 0) * TILE] += p.use3 ? dz * p.u : 0.0f;
+        ac[(G_TW + 1) * TILE] += p.use3 ? dz * p.v : 0.0f;
+        ac[(G_TW + 2) * TILE] += dz;
+        ac[G_CX * TILE] += -2.0f * LOWPASS * drho2 * dx;
+        ac[G_CY * TILE] += -2.0f * LOWPASS * drho2 * dy;
+        ac[G_O * TILE] += da * p.gauss;
+        ac[(G_N + 0) * TILE] += w * gn0[q];
+        ac[(G_N + 1) * TILE] += w * gn1[q];
+        ac[(G_N + 2) * TILE] += w * gn2[q];
+        for (int d = 0; d < D; ++d) ac[(G_F + d) * TILE] += w * gfeat[d * TILE_PIX + q];
+      }
     }
-    float sA0 = 0, sA1 = 0, sA2 = 0, sB0 = 0, sB1 = 0, sB2 = 0, sC0 = 0, sC1 = 0, sC2 = 0;
-    float sW0 = 0, sW1 = 0, sW2 = 0, sCX = 0, sCY = 0, sO = 0, sN0 = 0, sN1 = 0, sN2 = 0;
-#pragma omp simd reduction(+ : sA0, sA1, sA2, sB0, sB1, sB2, sC0, sC1, sC2, sW0, sW1, sW2, sCX, sCY, sO, sN0, sN1, sN2)
-    for (int q = q0; q < q1; ++q) {
-      const float dx = fx0 + (float)(q & (TILE - 1)), dy = fy0 + (float)(q / TILE);
-      const Pair p = eval_pair(sc, dx, dy, near_plane);
-      const bool c = p.hit & (j <= last[q]);
-      const float inv_one_m = 1.0f / (1.0f - p.alpha);
-      const float Tk = T[q] * inv_one_m;
-      const float w = c ? p.alpha * Tk : 0.0f;
-      const float m = m_coef * (1.0f - near_plane * p.inv_z);
-      const float g = gal[q] + n0 * gn0[q] + n1 * gn1[q] + n2 * gn2[q] + gda[q] * (p.z - depth[q]) +
-                      gdist[q] * (m * m * acc_a[q] - 2.0f * m * b1[q] + b2[q]) + fdot[q];
-      const float dalpha = Tk * g - S[q] * inv_one_m;
-      S[q] = c ? S[q] + g * w : S[q];
-      T[q] = c ? Tk : T[q];
-      wbuf[q] = w;
-      // Distortion: dD/dm_k = 2 w_k (m_k A - B1); dm/dz = m_coef near / z^2.
-      const float dmdz = m_coef * near_plane * p.inv_z * p.inv_z;
-      float dz = w * gda[q] + gdist[q] * 2.0f * w * (m * acc_a[q] - b1[q]) * dmdz;
-      dz += (c & (medi[q] == j)) ? gmed[q] : 0.0f;
-      dz = c ? dz : 0.0f;
-      // alpha = min(0.99, o G): no gradient where the clamp holds.
-      const float da = (c & p.open) ? dalpha : 0.0f;
-      const float drho = -0.5f * da * p.alpha;  // d(o exp(-rho/2))/drho = -alpha/2
-      // 3D branch: rho = u^2 + v^2, z = u T_w.x + v T_w.y + T_w.z, (u, v) = (q_x, q_y) / q_z,
-      // q = dx A + dy B + C.
-      const float gu = p.use3 ? 2.0f * drho * p.u + dz * tw0 : 0.0f;
-      const float gv = p.use3 ? 2.0f * drho * p.v + dz * tw1 : 0.0f;
-      const float dqx = gu * p.inv_qz, dqy = gv * p.inv_qz;
-      const float dqz = -(gu * p.u + gv * p.v) * p.inv_qz;
-      // Low-pass branch: rho = 2 |(x, y) - c|^2, z = T_w.z.
-      const float drho2 = p.use3 ? 0.0f : drho;
-      sA0 += dx * dqx;
-      sA1 += dx * dqy;
-      sA2 += dx * dqz;
-      sB0 += dy * dqx;
-      sB1 += dy * dqy;
-      sB2 += dy * dqz;
-      sC0 += dqx;
-      sC1 += dqy;
-      sC2 += dqz;
-      sW0 += p.use3 ? dz * p.u : 0.0f;
-      sW1 += p.use3 ? dz * p.v : 0.0f;
-      sW2 += dz;
-      sCX += -2.0f * LOWPASS * drho2 * dx;
-      sCY += -2.0f * LOWPASS * drho2 * dy;
-      sO += da * p.gauss;
-      sN0 += w * gn0[q];
-      sN1 += w * gn1[q];
-      sN2 += w * gn2[q];
-    }
-    const float sums[G_F] = {sA0, sA1, sA2, sB0, sB1, sB2, sC0, sC1, sC2, sW0, sW1, sW2, sCX, sCY, sO, sN0, sN1, sN2};
-    for (int k = 0; k < G_F; ++k) out[k] = sums[k];
-    for (int d = 0; d < D; ++d) {
-      const float* MR_RESTRICT gfd = gfeat + d * TILE_PIX;
+    for (int k = 0; k < gstride; ++k) {
+      const float* MR_RESTRICT ak = acc + k * TILE;
       float sum = 0.0f;
-#pragma omp simd reduction(+ : sum)
-      for (int q = q0; q < q1; ++q) sum += wbuf[q] * gfd[q];
-      out[G_F + d] = sum;
+      for (int l = 0; l < TILE; ++l) sum += ak[l];
+      out[k] = sum;
     }
+  }
+}
+
+using TileFn = void (*)(const BwdArgs&, int, float*, int32_t*, float*);
+
+TileFn pick(int D) {
+  switch (D) {
+    case 1: return backward_tile<1>;
+    case 2: return backward_tile<2>;
+    case 3: return backward_tile<3>;
+    case 4: return backward_tile<4>;
+    case 5: return backward_tile<5>;
+    case 6: return backward_tile<6>;
+    case 7: return backward_tile<7>;
+    case 8: return backward_tile<8>;
+    default: return backward_tile<0>;
   }
 }
 
@@ -247,14 +259,17 @@ void composite_backward(Plan& plan, const OutputGrads& go, const InputGrads& gi)
   a.g_distortion = go.distortion;
   a.partials = partials.data();
   a.tile_bg = tile_bg.data();
+  a.entry_rows = plan.entry_rows.data();
+  const TileFn fn = pick(D);
   StageTimer timer;
 #pragma omp parallel num_threads(plan.nthreads)
   {
-    std::vector<float> scratch((size_t)(B_GF + D + 2) * TILE_PIX);
+    std::vector<float> scratch((size_t)(B_GF + D) * TILE_PIX);
     std::vector<int32_t> iscratch(2 * TILE_PIX);
+    std::vector<float> acc((size_t)gstride * TILE);
     std::vector<float> g(gstride);
 #pragma omp for schedule(dynamic, 1)
-    for (int t = 0; t < tiles; ++t) backward_tile(a, t, scratch.data(), iscratch.data());
+    for (int t = 0; t < tiles; ++t) fn(a, t, scratch.data(), iscratch.data(), acc.data());
 #pragma omp single nowait
     timer.lap("backward tiles");  // after the loop's barrier; nowait adds none
 
@@ -265,7 +280,14 @@ void composite_backward(Plan& plan, const OutputGrads& go, const InputGrads& gi)
     // written sequentially, only the partials are gathered.
 #pragma omp for schedule(static)
     for (int64_t i = 0; i < plan.M; ++i) {
-      if (!plan.visible[i]) continue;
+      if (!plan.visible[i]) {  // the outputs are not cleared by the caller: write the zeros
+        for (int c = 0; c < 3; ++c) gi.means[3 * i + c] = 0.0f;
+        for (int c = 0; c < 4; ++c) gi.quats[4 * i + c] = 0.0f;
+        for (int c = 0; c < 2; ++c) gi.scales[2 * i + c] = gi.means2d[2 * i + c] = 0.0f;
+        gi.opacities[i] = 0.0f;
+        for (int d = 0; d < D; ++d) gi.features[(int64_t)D * i + d] = 0.0f;
+        continue;
+      }
       std::fill(g.begin(), g.end(), 0.0f);
       for (int64_t e = plan.entry_offsets[i]; e < plan.entry_offsets[i + 1]; ++e) {
         const float* pe = a.partials + e * gstride;

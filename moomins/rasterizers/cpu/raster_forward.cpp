@@ -21,6 +21,7 @@ struct FwdArgs {
   float *out_features, *out_alpha, *out_normal, *out_depth, *out_median, *out_distortion;
   float* state_f;
   int32_t* state_i;
+  uint8_t* entry_rows;  // per tile-list slot: the trimmed rows [r_lo, r_hi) of that entry
 };
 
 // Scratch planes of one tile (structure of arrays: plane[pixel], pixel = row * TILE + lane).
@@ -69,48 +70,60 @@ int64_t forward_tile(const FwdArgs& a, int tile, float* scratch, int32_t* iscrat
     const float* MR_RESTRICT ps = a.packed + (int64_t)s * stride;
     const Box box = record_box(ps);
     const SurfConst sc = surf_const(ps);
-    // The rows the footprint box reaches, trimmed to those the footprint may hit in this tile.
+    // The rows the footprint box reaches, trimmed to those the footprint may hit in this tile;
+    // kept for the backward pass, which visits the same entries.
     int r_lo = std::max(box.y0, y0) - y0, r_hi = std::min(box.y1, y0 + nrows) - y0;
     trim_rows(sc, x0, y0, r_lo, r_hi);
+    a.entry_rows[2 * jj] = (uint8_t)r_lo;
+    a.entry_rows[2 * jj + 1] = (uint8_t)std::max(r_lo, r_hi);
     if (r_lo >= r_hi) continue;
     const float n0 = ps[P_N], n1 = ps[P_N + 1], n2 = ps[P_N + 2];
     const float* MR_RESTRICT fs = ps + P_F;
     const float fx0 = (float)x0 - sc.cx, fy0 = (float)y0 - sc.cy;
-    int stops = 0, evals = 0;
-    // One SIMD loop over every pixel of those rows: independent iterations, constants hoisted.
-#pragma omp simd reduction(+ : stops, evals)
-    for (int q = r_lo * TILE; q < r_hi * TILE; ++q) {
-      const Pair p = eval_pair(sc, fx0 + (float)(q & (TILE - 1)), fy0 + (float)(q / TILE), near_plane);
-      const bool live = done[q] == 0.0f;
-      evals += live ? 1 : 0;
-      const bool hit = live & p.hit;
-      const float Tp = T[q];
-      const float Tn = Tp * (1.0f - p.alpha);
-      const bool stop = hit & (Tn < T_STOP);
-      const bool take = hit & !stop;
-      stops += stop ? 1 : 0;
-      done[q] = stop ? 1.0f : done[q];
-      const float w = take ? p.alpha * Tp : 0.0f;
-      const float m = take ? m_coef * (1.0f - near_plane * p.inv_z) : 0.0f;
-      const float z = take ? p.z : 0.0f;
-      // One-pass distortion (2DGS): w_k (m_k^2 A + B2 - 2 m_k B1) with the sums before k.
-      dist[q] += w * (m * m * acc_a[q] + b2[q] - 2.0f * m * b1[q]);
-      acc_a[q] += w;
-      b1[q] += w * m;
-      b2[q] += w * m * m;
-      const bool is_med = take & (Tp > MEDIAN_T);
-      med[q] = is_med ? z : med[q];
-      medi[q] = is_med ? j : medi[q];
-      last[q] = take ? j : last[q];
-      acc_n0[q] += w * n0;
-      acc_n1[q] += w * n1;
-      acc_n2[q] += w * n2;
-      acc_z[q] += w * z;
-      T[q] = take ? Tn : Tp;
-      for (int d = 0; d < D; ++d) feat[d * TILE_PIX + q] += w * fs[d];
+    int32_t stops[TILE] = {0}, evals[TILE] = {0};  // per lane, summed once per entry
+    for (int r = r_lo; r < r_hi; ++r) {
+      const float dy = fy0 + (float)r;
+      const int o = r * TILE;
+#pragma omp simd
+      for (int l = 0; l < TILE; ++l) {
+        const int q = o + l;
+        const Pair p = eval_pair(sc, fx0 + (float)l, dy, near_plane);
+        const bool live = done[q] == 0.0f;
+        evals[l] += live ? 1 : 0;
+        const bool hit = live & p.hit;
+        const float Tp = T[q];
+        const float Tn = Tp * (1.0f - p.alpha);
+        const bool stop = hit & (Tn < T_STOP);
+        const bool take = hit & !stop;
+        stops[l] += stop ? 1 : 0;
+        done[q] = stop ? 1.0f : done[q];
+        const float w = take ? p.alpha * Tp : 0.0f;
+        const float m = take ? m_coef * (1.0f - near_plane * p.inv_z) : 0.0f;
+        const float z = take ? p.z : 0.0f;
+        // One-pass distortion (2DGS): w_k (m_k^2 A + B2 - 2 m_k B1) with the sums before k.
+        dist[q] += w * (m * m * acc_a[q] + b2[q] - 2.0f * m * b1[q]);
+        acc_a[q] += w;
+        b1[q] += w * m;
+        b2[q] += w * m * m;
+        const bool is_med = take & (Tp > MEDIAN_T);
+        med[q] = is_med ? z : med[q];
+        medi[q] = is_med ? j : medi[q];
+        last[q] = take ? j : last[q];
+        acc_n0[q] += w * n0;
+        acc_n1[q] += w * n1;
+        acc_n2[q] += w * n2;
+        acc_z[q] += w * z;
+        T[q] = take ? Tn : Tp;
+        for (int d = 0; d < D; ++d) feat[d * TILE_PIX + q] += w * fs[d];
+      }
     }
-    pairs += evals;
-    alive -= stops;
+    int stop_sum = 0, eval_sum = 0;
+    for (int l = 0; l < TILE; ++l) {
+      stop_sum += stops[l];
+      eval_sum += evals[l];
+    }
+    pairs += eval_sum;
+    alive -= stop_sum;
   }
 
   // Write back the tile.
@@ -185,6 +198,8 @@ int64_t composite_forward(Plan& plan, float* out_features, float* out_alpha, flo
   a.out_distortion = out_distortion;
   a.state_f = plan.state_f.data();
   a.state_i = plan.state_i.data();
+  plan.entry_rows.resize(2 * plan.tile_list.size());
+  a.entry_rows = plan.entry_rows.data();
   const int tiles = a.f.tiles_x * a.f.tiles_y;
   const TileFn fn = pick(D);
   int64_t pairs = 0;

@@ -54,6 +54,7 @@ struct Plan {
   std::vector<int64_t> rank;            // M: s of a visible surfel i (undefined for the others)
   std::vector<float> packed_storage;    // backs `packed` (64-byte aligned inside it)
   float* packed = nullptr;              // n x packed_stride(D)
+  std::vector<int32_t> sboxes;          // n x 4: the boxes again, compact, for binning
   // Entries (one surfel in one tile) are numbered by original index, surfel-major: surfel i owns
   // [entry_offsets[i], entry_offsets[i+1]), one per tile of its box in row-major tile order.
   // The backward pass sums each surfel's partials in that fixed order (thread-count independent)
@@ -67,6 +68,7 @@ struct Plan {
   std::vector<float> background;  // D
   std::vector<float> state_f;     // pixels x SF_COUNT
   std::vector<int32_t> state_i;   // pixels x SI_COUNT
+  std::vector<uint8_t> entry_rows;  // 2 per tile-list slot: rows [r_lo, r_hi) the forward kept
   int64_t n_pairs = 0;
 
   // Scratch of the backward pass, kept with the plan so that its capacity is reused.

@@ -44,6 +44,7 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
     plan.entry_offsets[i + 1] = plan.entry_offsets[i] + count;
   }
   plan.entry_base.resize(n);
+  plan.sboxes.resize(4 * n);
 
   // In index order, scattering to compositing order: the reads (a dozen arrays) stay
   // sequential and only the packed record is written at a random place.
@@ -65,14 +66,17 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
     ps[P_INVZC] = 1.0f / tw[2];
     for (int c = 0; c < 3; ++c) ps[P_N + c] = plan.normals[3 * i + c];
     for (int d = 0; d < D; ++d) ps[P_F + d] = features[(int64_t)D * i + d];
-    for (int c = 0; c < 4; ++c) ps[P_BOX + c] = (float)plan.bboxes[4 * i + c];
+    for (int c = 0; c < 4; ++c) {
+      ps[P_BOX + c] = (float)plan.bboxes[4 * i + c];
+      plan.sboxes[4 * s + c] = plan.bboxes[4 * i + c];
+    }
   }
 
   // A stable counting sort of the entries by tile: each tile lists its surfels in compositing
   // order. Serial and O(entries): cheaper than any parallel scheme at these sizes.
   std::vector<int64_t> counts((size_t)tiles + 1, 0);
   for (int64_t s = 0; s < n; ++s) {
-    const TileRange r = tile_range(record_box(plan.packed + s * stride));
+    const TileRange r = tile_range(&plan.sboxes[4 * s]);
     for (int ty = r.ty0; ty <= r.ty1; ++ty)
       for (int tx = r.tx0; tx <= r.tx1; ++tx) counts[(size_t)ty * plan.f.tiles_x + tx + 1] += 1;
   }
@@ -80,7 +84,7 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
   plan.tile_offsets = counts;
   plan.tile_list.resize(counts[tiles]);
   for (int64_t s = 0; s < n; ++s) {
-    const TileRange r = tile_range(record_box(plan.packed + s * stride));
+    const TileRange r = tile_range(&plan.sboxes[4 * s]);
     for (int ty = r.ty0; ty <= r.ty1; ++ty)
       for (int tx = r.tx0; tx <= r.tx1; ++tx) plan.tile_list[counts[(size_t)ty * plan.f.tiles_x + tx]++] = (int32_t)s;
   }

@@ -164,38 +164,62 @@ def _digest(compiler: str, version: str, flags: tuple[str, ...]) -> str:
 
 
 def _cpu_signature() -> str:
+    """The CPU model and its feature flags (two VMs may share a model name but not the flags)."""
+    import platform
+
+    found: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo", encoding="utf-8") as handle:
             for line in handle:
-                if line.startswith(("model name", "flags", "Features", "CPU part")):
-                    return line
+                key = line.split(":", 1)[0].strip()
+                if key in ("model name", "flags", "Features", "CPU part") and key not in found:
+                    found[key] = line
     except OSError:
         pass
-    import platform
-
-    return platform.machine() + platform.processor()
+    return "".join(found.values()) or platform.machine() + platform.processor()
 
 
 def _compile(compiler: str, flags: tuple[str, ...], target: Path) -> tuple[float, Optional[str]]:
-    """Compile into a temporary file beside ``target`` and move it in place atomically (several
+    """Compile the sources in parallel (one compiler process each, then one link) into a
+    temporary directory beside ``target``, and move the library in place atomically (several
     processes may build at once). Returns (seconds, None) or (seconds, error message)."""
     target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(suffix=".so", dir=target.parent)
-    os.close(fd)
-    command = [compiler, *flags, "-I", str(SOURCE_DIR), *(str(SOURCE_DIR / s) for s in SOURCES), "-o", tmp_name]
     start = time.perf_counter()
-    try:
-        done = subprocess.run(command, capture_output=True, text=True, timeout=600)
-    except (OSError, subprocess.SubprocessError) as error:
-        os.unlink(tmp_name)
-        return time.perf_counter() - start, f"could not run {compiler}: {error}"
-    seconds = time.perf_counter() - start
-    if done.returncode != 0:
-        os.unlink(tmp_name)
-        tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
-        return seconds, "; ".join(tail) or f"exit status {done.returncode}"
-    os.replace(tmp_name, target)
-    return seconds, None
+    compile_flags = [f for f in flags if f != "-shared"]
+    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+        objects = [str(Path(tmp) / (Path(source).stem + ".o")) for source in SOURCES]
+        try:
+            jobs = [
+                subprocess.Popen(
+                    [compiler, *compile_flags, "-c", "-I", str(SOURCE_DIR), str(SOURCE_DIR / source), "-o", obj],
+                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                )
+                for source, obj in zip(SOURCES, objects)
+            ]
+        except OSError as error:
+            return time.perf_counter() - start, f"could not run {compiler}: {error}"
+        failure = None
+        for job in jobs:
+            try:
+                _, err = job.communicate(timeout=600)
+            except subprocess.TimeoutExpired:
+                job.kill()
+                _, err = job.communicate()
+            if job.returncode != 0 and failure is None:
+                failure = "; ".join(err.strip().splitlines()[-3:]) or f"exit status {job.returncode}"
+        if failure is not None:
+            return time.perf_counter() - start, failure
+        library = str(Path(tmp) / LIBRARY_NAME)
+        try:
+            done = subprocess.run([compiler, *flags, *objects, "-o", library], capture_output=True, text=True,
+                                  timeout=600)
+        except (OSError, subprocess.SubprocessError) as error:
+            return time.perf_counter() - start, f"could not link with {compiler}: {error}"
+        if done.returncode != 0:
+            tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
+            return time.perf_counter() - start, "; ".join(tail) or f"exit status {done.returncode}"
+        os.replace(library, target)
+    return time.perf_counter() - start, None
 
 
 def _open(path: Path, compiler: str, flags: tuple[str, ...], seconds: float) -> BuiltLibrary:

@@ -9,6 +9,9 @@ namespace mr {
 
 namespace {
 
+// Chunks of the binning's counting sort (a constant, so the work split never depends on threads).
+constexpr int kBinChunks = 8;
+
 struct TileRange {
   int tx0, ty0, tx1, ty1;  // inclusive tile range of a non-empty pixel box
 };
@@ -72,21 +75,43 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
     }
   }
 
-  // A stable counting sort of the entries by tile: each tile lists its surfels in compositing
-  // order. Serial and O(entries): cheaper than any parallel scheme at these sizes.
-  std::vector<int64_t> counts((size_t)tiles + 1, 0);
-  for (int64_t s = 0; s < n; ++s) {
-    const TileRange r = tile_range(&plan.sboxes[4 * s]);
-    for (int ty = r.ty0; ty <= r.ty1; ++ty)
-      for (int tx = r.tx0; tx <= r.tx1; ++tx) counts[(size_t)ty * plan.f.tiles_x + tx + 1] += 1;
+  // A stable counting sort of the entries by tile, so that each tile lists its surfels in
+  // compositing order. In parallel over a fixed number of contiguous chunks of s: chunk c's
+  // entries of a tile go after those of chunks < c, so each list stays in s order (and the
+  // result is the same for any thread count).
+  const int chunks = kBinChunks;
+  const int tx_count = plan.f.tiles_x;
+  std::vector<int64_t> counts((size_t)chunks * tiles, 0);  // [chunk][tile]
+#pragma omp parallel for schedule(static) num_threads(plan.nthreads)
+  for (int c = 0; c < chunks; ++c) {
+    int64_t* row = counts.data() + (size_t)c * tiles;
+    for (int64_t s = n * c / chunks; s < n * (c + 1) / chunks; ++s) {
+      const TileRange r = tile_range(&plan.sboxes[4 * s]);
+      for (int ty = r.ty0; ty <= r.ty1; ++ty)
+        for (int tx = r.tx0; tx <= r.tx1; ++tx) row[ty * tx_count + tx] += 1;
+    }
   }
-  for (int t = 0; t < tiles; ++t) counts[t + 1] += counts[t];
-  plan.tile_offsets = counts;
-  plan.tile_list.resize(counts[tiles]);
-  for (int64_t s = 0; s < n; ++s) {
-    const TileRange r = tile_range(&plan.sboxes[4 * s]);
-    for (int ty = r.ty0; ty <= r.ty1; ++ty)
-      for (int tx = r.tx0; tx <= r.tx1; ++tx) plan.tile_list[counts[(size_t)ty * plan.f.tiles_x + tx]++] = (int32_t)s;
+  // Offsets: tile-major, then chunk.
+  plan.tile_offsets.assign((size_t)tiles + 1, 0);
+  int64_t running = 0;
+  for (int t = 0; t < tiles; ++t) {
+    plan.tile_offsets[t] = running;
+    for (int c = 0; c < chunks; ++c) {
+      const int64_t k = counts[(size_t)c * tiles + t];
+      counts[(size_t)c * tiles + t] = running;  // becomes chunk c's cursor in tile t
+      running += k;
+    }
+  }
+  plan.tile_offsets[tiles] = running;
+  plan.tile_list.resize(running);
+#pragma omp parallel for schedule(static) num_threads(plan.nthreads)
+  for (int c = 0; c < chunks; ++c) {
+    int64_t* cursor = counts.data() + (size_t)c * tiles;
+    for (int64_t s = n * c / chunks; s < n * (c + 1) / chunks; ++s) {
+      const TileRange r = tile_range(&plan.sboxes[4 * s]);
+      for (int ty = r.ty0; ty <= r.ty1; ++ty)
+        for (int tx = r.tx0; tx <= r.tx1; ++tx) plan.tile_list[cursor[ty * tx_count + tx]++] = (int32_t)s;
+    }
   }
 }
 

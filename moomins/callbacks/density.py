@@ -335,7 +335,8 @@ def density_config(cfg: Any, seed: int = 0) -> DensityConfig:
     unknown = set(values) - known - {"enabled"}
     if unknown:
         raise ConfigError(f"callbacks.adc: unknown keys {sorted(unknown)}; known: {sorted(known)}")
-    values.pop("enabled", None)
+    if values.pop("enabled", True) is False:
+        values["mode"] = "off"
     values.setdefault("seed", seed)
     return DensityConfig(**values)
 

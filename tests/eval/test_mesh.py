@@ -129,7 +129,7 @@ def _check(mesh, radius: float, est_to_gt: np.ndarray, back: np.ndarray, gt_mesh
 
 def test_surfels_on_a_sphere_give_its_mesh_within_two_percent(tmp_path) -> None:  # noqa: ANN001
     radius = 3.0
-    result = extract_mesh(*sphere_surfels(radius, 1500), rasterizer="torch", options=FAST)
+    result = extract_mesh(*sphere_surfels(radius, 1500), rasterizer="auto", options=FAST)
     mesh = result.mesh
     est_to_gt = np.abs(np.linalg.norm(mesh.vertices, axis=1) - radius)
     back = gt_to_est(fibonacci_sphere(5000) * radius, mesh)
@@ -143,7 +143,7 @@ def test_surfels_on_a_sphere_give_its_mesh_within_two_percent(tmp_path) -> None:
 
 def test_surfels_on_a_cube_give_its_mesh_within_two_percent() -> None:
     half = 1.0
-    result = extract_mesh(*cube_surfels(half, 16), rasterizer="torch", options=FAST)
+    result = extract_mesh(*cube_surfels(half, 16), rasterizer="auto", options=FAST)
     mesh = result.mesh
     est_to_gt = distance_to_cube(mesh.vertices, half)
     back = gt_to_est(sample_cube(half, 5000, np.random.default_rng(0)), mesh)
@@ -157,6 +157,6 @@ def test_surfels_on_a_cube_give_its_mesh_within_two_percent() -> None:
 
 def test_surfels_too_transparent_to_reach_alpha_one_half_give_an_empty_mesh() -> None:
     means, quats, scales, _ = sphere_surfels(1.0, 300)
-    result = extract_mesh(means, quats, scales, torch.full((300,), 0.01), rasterizer="torch",
+    result = extract_mesh(means, quats, scales, torch.full((300,), 0.01), rasterizer="auto",
                           options=MeshOptions(n_views=60, resolution=32))
     assert len(result.mesh.faces) == 0

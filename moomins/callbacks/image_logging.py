@@ -1,0 +1,154 @@
+"""Logging of a run: TensorBoard images and the final mesh, and the progress bar.
+
+Scalars (every loss term, the surfel count, the active instances) are logged by the system's
+training step; MRE/MTE/d_c by the evaluation callback; ADC and removal events by their callbacks.
+This module adds what needs a render or a mesh:
+
+* :class:`ImageLogging`: every ``every_n_steps`` steps (and at the end) one render of all active
+  instances without dropout over a black background, masked as in training (Eqs. 1–3 with
+  Q = all active), logged as TensorBoard images ``images/target`` (I_mask^ref), ``images/render``
+  (I_mask^est), ``images/error`` (per-pixel L1 inside the visible masks of the active instances),
+  ``images/instance_error`` (each active instance's visible mask filled with its e_q, the error
+  robust instance removal thresholds, relative to the largest), ``images/alpha`` and
+  ``images/normals`` (camera-frame unit normals mapped to [0, 1]); at the end the final mesh as a
+  TensorBoard mesh summary ``mesh/final`` (when a mesh evaluator made one).
+* :class:`MooMInsProgressBar`: the TQDM bar shows step, loss, surfel count and MRE when known
+  (``system.progress_mre``, set by the evaluation callback).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Optional
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import TQDMProgressBar
+from torch import Tensor
+
+from moomins.callbacks.instance_removal import per_instance_errors, render_masked
+
+log = logging.getLogger("moomins")
+
+
+def _to_rgb(image: Tensor) -> Tensor:
+    """(H,W,C) with C in {1,3} (or more: the first 3) → (H,W,3) in [0,1]."""
+    image = image.detach().float().cpu()
+    if image.shape[-1] == 1:
+        image = image.expand(*image.shape[:2], 3)
+    return image[..., :3].clamp(0.0, 1.0)
+
+
+def heatmap(values: Tensor, valid: Optional[Tensor] = None) -> Tensor:
+    """(H,W) ≥ 0 values → (H,W,3) a black–red–yellow–white ramp over [0, max]; invalid pixels black."""
+    v = values.detach().float().cpu()
+    if valid is not None:
+        v = torch.where(valid, v, torch.zeros_like(v))
+    top = float(v.max()) if v.numel() else 0.0
+    x = (v / top).clamp(0, 1) if top > 0 else torch.zeros_like(v)
+    rgb = torch.stack([(3 * x).clamp(0, 1), (3 * x - 1).clamp(0, 1), (3 * x - 2).clamp(0, 1)], dim=-1)
+    if valid is not None:
+        rgb = torch.where(valid[..., None], rgb, torch.zeros_like(rgb))
+    return rgb
+
+
+def diagnostic_images(masked: dict[str, Any], visible: Tensor) -> dict[str, Tensor]:
+    """The (H,W,3) images of one masked render (see the module docstring)."""
+    estimate, reference = masked["estimate"], masked["reference"]
+    raster = masked["rendered"]["raster"]
+    kept = masked["kept_index"]
+    inside = visible[kept].any(dim=0)
+    l1 = (estimate - reference).abs().mean(dim=-1)
+    errors = per_instance_errors(estimate, reference, visible, kept)
+    per_instance = torch.zeros(l1.shape)
+    for q, e in zip(kept.tolist(), errors.tolist()):
+        if np.isfinite(e):
+            per_instance[visible[q]] = float(e)
+    alpha = raster.alpha.detach().float().cpu()
+    normal = raster.normal.detach().float().cpu() / alpha.clamp_min(1e-6)
+    normal = torch.where(alpha > 1e-3, normal * 0.5 + 0.5, torch.zeros_like(normal))
+    return {
+        "target": _to_rgb(reference),
+        "render": _to_rgb(estimate),
+        "error": heatmap(l1, inside),
+        "instance_error": heatmap(per_instance, inside),
+        "alpha": _to_rgb(alpha),
+        "normals": normal.clamp(0.0, 1.0),
+    }
+
+
+class ImageLogging(L.Callback):
+    """TensorBoard images every ``every_n_steps`` steps and at the end; the final mesh.
+
+    Args:
+        image (H,W,C), visible (J,H,W), amodal (J,H,W): the scene arrays.
+        every_n_steps: 0 logs only at the end.
+        mesh_source: an object with a ``meshes`` dict (``MeshEvaluator``) whose "final" entry is logged.
+    """
+
+    def __init__(self, image: Any, visible: Any, amodal: Any, every_n_steps: int = 500,
+                 mesh_source: Any = None, log_mesh: bool = True) -> None:
+        self.image = torch.as_tensor(np.asarray(image)).float()
+        self.visible = torch.as_tensor(np.asarray(visible)).bool()
+        self.amodal = torch.as_tensor(np.asarray(amodal)).bool()
+        self.every_n_steps = int(every_n_steps)
+        self.mesh_source = mesh_source
+        self.log_mesh = bool(log_mesh)
+        self.logged_steps: list[int] = []
+
+    @staticmethod
+    def _writer(system: Any) -> Any:
+        try:
+            logger = system.logger
+        except Exception:  # noqa: BLE001 - outside a Trainer
+            return None
+        experiment = getattr(logger, "experiment", None) if logger is not None else None
+        return experiment if hasattr(experiment, "add_image") else None
+
+    def log_images(self, system: Any, step: int, tag: str = "images") -> dict[str, Tensor]:
+        active = system.poses.active.detach().cpu().bool()
+        images = diagnostic_images(render_masked(system, self.image, self.visible, self.amodal, active), self.visible)
+        writer = self._writer(system)
+        if writer is not None:
+            for name, picture in images.items():
+                writer.add_image(f"{tag}/{name}", picture, global_step=step, dataformats="HWC")
+        self.logged_steps.append(step)
+        return images
+
+    def on_train_batch_end(self, trainer: L.Trainer, system: Any, outputs: Any, batch: Any, batch_idx: int) -> None:
+        step = int(trainer.global_step)
+        if self.every_n_steps > 0 and step % self.every_n_steps == 0 and step < trainer.max_steps:
+            self.log_images(system, step)
+
+    def on_train_end(self, trainer: L.Trainer, system: Any) -> None:
+        step = int(trainer.global_step)
+        self.log_images(system, step)
+        writer = self._writer(system)
+        mesh = getattr(self.mesh_source, "meshes", {}).get("final") if self.mesh_source is not None else None
+        if writer is not None and self.log_mesh and mesh is not None and len(mesh.faces) > 0:
+            writer.add_mesh("mesh/final", vertices=torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32)[None],
+                            faces=torch.as_tensor(np.asarray(mesh.faces), dtype=torch.int32)[None], global_step=step)
+
+
+class MooMInsProgressBar(TQDMProgressBar):
+    """TQDM bar with step, loss, surfel count and (once evaluated) MRE in degrees."""
+
+    def get_metrics(self, trainer: L.Trainer, pl_module: Any) -> dict[str, Any]:
+        logged = super().get_metrics(trainer, pl_module)
+        shown: dict[str, Any] = {"step": int(trainer.global_step)}
+        for source, name in (("loss/total", "loss"), ("surfels", "surfels")):
+            if source in logged:
+                shown[name] = logged[source]
+        if "surfels" in shown:
+            try:
+                shown["surfels"] = int(float(shown["surfels"]))
+            except (TypeError, ValueError):
+                pass
+        mre = getattr(pl_module, "progress_mre", None)
+        if mre is not None:
+            shown["mre"] = f"{float(mre):.3f}"
+        return shown
+
+
+__all__ = ["ImageLogging", "MooMInsProgressBar", "diagnostic_images", "heatmap"]

@@ -1,0 +1,95 @@
+"""The mesh of the current canonical object and its Chamfer distance, for the evaluation callback.
+
+``MeshEvaluator(system, stage, alignment)`` is the ``mesh_evaluator`` of
+``moomins.callbacks.evaluation.EvaluationCallback`` (called at "init" and "final"):
+
+* it extracts the mesh of the canonical surfels (``moomins.eval.mesh.extract_mesh``, with the
+  run's own rasterizer backend) and writes ``mesh.ply`` at "final", ``mesh_init.ply`` at "init"
+  (object frame, run units);
+* where the scene has a GT mesh it computes d_c in GT units (``moomins.eval.chamfer``): the
+  estimated object frame differs from the GT object frame by a similarity. The pose evaluation
+  aligns camera-in-object positions, p_gt ~ s R p_est + t, i.e. its Sim(3) ``alignment`` maps
+  points of the ESTIMATED object frame into the GT object frame; applied to the estimated mesh's
+  vertices it is exactly the start that ``chamfer_distance(init_sim3=...)`` expects
+  (x_gt = s R x_est + t), then refined by similarity ICP. Without an alignment (no GT poses)
+  ICP starts from matching centroids and RMS radii.
+
+Returns {"chamfer", "chamfer_est_to_gt", "chamfer_gt_to_est"} (None where not computed) plus
+"mesh_vertices", "mesh_faces" and "mesh_seconds".
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any, Optional, Sequence
+
+from moomins.eval.mesh import MeshOptions, extract_mesh, write_mesh
+
+log = logging.getLogger("moomins")
+
+MESH_FILES = {"final": "mesh.ply", "init": "mesh_init.ply"}
+
+
+class MeshEvaluator:
+    """Callable ``(system, stage, alignment) -> dict`` (see the module docstring).
+
+    Args:
+        out_dir: the run directory (meshes are written there).
+        gt_mesh: the GT ``trimesh.Trimesh`` in the GT object frame, GT units, or None.
+        options: mesh extraction settings.
+        stages: the stages that extract a mesh at all (others return nothing).
+        icp: refine the pose alignment by similarity ICP before measuring d_c.
+    """
+
+    def __init__(self, out_dir: Path | str, gt_mesh: Any = None, options: Optional[MeshOptions] = None,
+                 stages: Sequence[str] = ("init", "final"), icp: bool = True) -> None:
+        self.out_dir = Path(out_dir)
+        self.gt_mesh = gt_mesh
+        self.options = options or MeshOptions()
+        self.stages = tuple(stages)
+        self.icp = bool(icp)
+        self.meshes: dict[str, Any] = {}  # stage -> trimesh.Trimesh (for logging)
+
+    def __call__(self, system: Any, stage: str, alignment: Optional[tuple] = None) -> dict[str, Any]:
+        empty = {"chamfer": None, "chamfer_est_to_gt": None, "chamfer_gt_to_est": None}
+        if stage not in self.stages:
+            return {}
+        started = time.perf_counter()
+        surf = system.surfels.activated()
+        rasterizer = getattr(system, "rasterize", None) or getattr(system, "rasterizer_name", "auto")
+        result = extract_mesh(surf.means, surf.quats, surf.scales, surf.opacities, rasterizer, self.options)
+        mesh = result.mesh
+        self.meshes[stage] = mesh
+        name = MESH_FILES.get(stage, f"mesh_{stage}.ply")
+        if len(mesh.faces) > 0:
+            write_mesh(mesh, self.out_dir / name)
+        else:
+            log.warning("mesh extraction at %s gave no surface; %s not written", stage, name)
+        out: dict[str, Any] = dict(empty, mesh_vertices=int(len(mesh.vertices)), mesh_faces=int(len(mesh.faces)))
+        if self.gt_mesh is not None and len(mesh.faces) > 0:
+            from moomins.eval.chamfer import chamfer_distance
+
+            chamfer = chamfer_distance(mesh, self.gt_mesh, init_sim3=alignment, icp=self.icp)
+            out.update(chamfer=chamfer.d_c, chamfer_est_to_gt=chamfer.est_to_gt,
+                       chamfer_gt_to_est=chamfer.gt_to_est)
+        out["mesh_seconds"] = time.perf_counter() - started
+        log.info("mesh at %s: %d vertices, %d faces%s (%.1f s)", stage, out["mesh_vertices"], out["mesh_faces"],
+                 f", d_c {out['chamfer']:.4g}" if out["chamfer"] is not None else "", out["mesh_seconds"])
+        return out
+
+
+def mesh_options(cfg: Any) -> MeshOptions:
+    """:class:`MeshOptions` from the ``callbacks.mesh_eval.mesh`` mapping."""
+    from moomins.errors import ConfigError
+
+    values = dict(cfg or {})
+    unknown = set(values) - set(MeshOptions.__dataclass_fields__)
+    if unknown:
+        raise ConfigError(f"callbacks.mesh_eval.mesh: unknown keys {sorted(unknown)}; "
+                          f"known: {sorted(MeshOptions.__dataclass_fields__)}")
+    return MeshOptions(**values)
+
+
+__all__ = ["MeshEvaluator", "mesh_options", "MESH_FILES"]

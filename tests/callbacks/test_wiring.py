@@ -1,0 +1,84 @@
+"""The callbacks built from conf/callbacks/default.yaml, and one short real run through all of them."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from moomins.callbacks import build_callbacks
+from moomins.callbacks.density import DensityControl
+from moomins.callbacks.evaluation import EvaluationCallback
+from moomins.callbacks.image_logging import ImageLogging, MooMInsProgressBar
+from moomins.callbacks.instance_removal import InstanceRemoval
+from moomins.datamodules.readers import load_scene
+from tests.conftest import compose_config
+
+
+def _cfg(scene_dir: Path, *extra: str):  # noqa: ANN202
+    return compose_config(["data=bop", f"data.scene_dir={scene_dir}", "rasterizer=auto", *extra])
+
+
+def test_default_config_builds_every_callback_in_order(tiny_die_scene_dir: Path, tmp_path: Path) -> None:
+    cfg = _cfg(tiny_die_scene_dir, "trainer.max_steps=3000")
+    scene = load_scene(cfg.data)
+    callbacks = build_callbacks(cfg, scene, None, tmp_path)
+    assert [type(c) for c in callbacks] == [EvaluationCallback, DensityControl, InstanceRemoval, ImageLogging,
+                                            MooMInsProgressBar]
+    assert callbacks[0].mesh_evaluator is not None
+    s = callbacks[1].schedule
+    assert (s.densify_from, s.densify_until, s.densify_every, s.reset_every) == (50, 1500, 10, 300)
+    assert callbacks[1].config.mode == "multi_instance" and callbacks[2].check_steps == {1500, 2100, 2700}
+
+    standard = build_callbacks(_cfg(tiny_die_scene_dir, "callbacks.adc.mode=standard",
+                                    "trainer.enable_progress_bar=false"), scene, None, tmp_path)
+    assert standard[1].config.mode == "standard" and not any(isinstance(c, MooMInsProgressBar) for c in standard)
+    off = build_callbacks(_cfg(tiny_die_scene_dir, "callbacks.adc.mode=off", "callbacks.mesh_eval.enabled=false",
+                               "callbacks.instance_removal.enabled=false", "callbacks.image_logging.enabled=false"),
+                          scene, None, tmp_path)
+    assert [type(c) for c in off] == [EvaluationCallback, MooMInsProgressBar] and off[0].mesh_evaluator is None
+    with pytest.raises(Exception, match="unknown keys"):
+        build_callbacks(_cfg(tiny_die_scene_dir, "+callbacks.adc.tresh=1"), scene, None, tmp_path)
+
+
+def _tags(run_dir: Path) -> tuple[set[str], set[str], dict[str, list[float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    scalars: dict[str, list[float]] = {}
+    images: set[str] = set()
+    for f in run_dir.rglob("events.out.tfevents.*"):
+        acc = EventAccumulator(str(f), size_guidance={"images": 0, "scalars": 0})
+        acc.Reload()
+        images |= set(acc.Tags()["images"])
+        for tag in acc.Tags()["scalars"]:
+            scalars.setdefault(tag, []).extend(e.value for e in acc.Scalars(tag))
+    return set(scalars), images, scalars
+
+
+def test_a_short_run_densifies_checks_instances_logs_images_and_writes_meshes(tiny_die_scene_dir: Path,
+                                                                              tmp_path: Path) -> None:
+    from moomins.pipeline import train_scene
+
+    # Small everywhere: the system's steps dominate. Mesh accuracy is tested in tests/eval.
+    cfg = _cfg(tiny_die_scene_dir, "trainer.max_steps=12", "trainer.enable_progress_bar=false",
+               "model.surfels.count=200", "trainer.log_every_n_steps=2",
+               # densify at step 10; no opacity reset (the final mesh needs opaque surfels)
+               "callbacks.adc.schedule_scale=0.01", "callbacks.adc.reset_every=10000000",
+               "callbacks.instance_removal.at_fractions=[]", "callbacks.instance_removal.steps=[8]",
+               "callbacks.image_logging.every_n_steps=6", "callbacks.mesh_eval.icp=false",
+               "callbacks.mesh_eval.mesh.n_views=8", "callbacks.mesh_eval.mesh.resolution=32",
+               "callbacks.mesh_eval.mesh.voxels_per_radius=20")
+    scene = load_scene(cfg.data)
+    train_scene(cfg, scene, tmp_path)
+    assert (tmp_path / "mesh_init.ply").is_file() and (tmp_path / "mesh.ply").is_file()
+    metrics = json.loads((tmp_path / "metrics.json").read_text())
+    for stage in ("init", "final"):
+        if scene.mesh is not None:
+            assert metrics[stage]["chamfer"] is not None and metrics[stage]["chamfer"] > 0, stage
+            assert metrics[stage]["chamfer_est_to_gt"] is not None and metrics[stage]["chamfer_gt_to_est"] is not None
+    assert all(r["removal_error"] is not None for r in metrics["instances"] if not r["removed"])
+    scalars, images, values = _tags(tmp_path)
+    assert {"adc/surfels", "adc/cloned", "adc/split", "adc/pruned", "removal/sigma_r"} <= scalars, scalars
+    assert len(values["adc/surfels"]) == 1
+    assert {f"images/{name}" for name in ("target", "render", "error", "instance_error", "alpha", "normals")} <= images

@@ -281,6 +281,23 @@ def test_no_compiler_on_path_is_reported(monkeypatch) -> None:
         build._build_or_load(None, build.cache_root())
 
 
+def test_auto_picks_cpu_without_cuda() -> None:
+    auto = pytest.importorskip("moomins.rasterizers.auto")
+    if torch.cuda.is_available():
+        pytest.skip("CUDA present: auto may pick gsplat")
+    assert auto.choose_backend(refresh=True) == "cpu"
+
+
+def test_released_memory_is_reallocated() -> None:
+    from moomins.rasterizers.cpu.function import release_cached_memory
+
+    scene = scenes.overlapping(seed=3).to(torch.float32)
+    before = _rasterize_cpu(*scene.args(), **scene.kwargs()).features
+    release_cached_memory()
+    after = _rasterize_cpu(*scene.args(), **scene.kwargs()).features
+    assert torch.equal(before, after)
+
+
 def test_cache_is_reused() -> None:
     first = build.load_library()
     build.forget()

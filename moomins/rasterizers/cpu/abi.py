@@ -21,6 +21,8 @@ SIGNATURES: dict[str, tuple[object, list[object]]] = {
     "mr_plan_forward": (_INT, [_P, *([_P] * 6)]),
     # handle, 6 output grads, 7 input grads -> status
     "mr_plan_backward": (_INT, [_P, *([_P] * 13)]),
+    # frees the recycled plans kept for the next call
+    "mr_pool_clear": (None, []),
 }
 
 # mr_plan_count ids

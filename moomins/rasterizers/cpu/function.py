@@ -74,6 +74,12 @@ def create_plan(
     return Plan(lib, handle, M, D, width, height)
 
 
+def release_cached_memory() -> None:
+    """Free the buffers the library keeps for the next call (a couple of recycled plans, about
+    50 MB per 80k surfels); the next call allocates afresh."""
+    load_library().lib.mr_pool_clear()
+
+
 class CompositeFunction(torch.autograd.Function):
     """features, alpha, normal, depth, median depth, distortion of a :class:`Plan`, with the
     gradients w.r.t. means, quats, scales, opacities, features, background and means2d."""

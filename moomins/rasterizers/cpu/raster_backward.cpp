@@ -278,7 +278,7 @@ void composite_backward(Plan& plan, const OutputGrads& go, const InputGrads& gi)
     // dL/da = b x g and dL/db = g x a), then through the projection.
     // In index order (visible surfels only): the per-surfel inputs and outputs are read and
     // written sequentially, only the partials are gathered.
-#pragma omp for schedule(static)
+#pragma omp for schedule(dynamic, 1024)
     for (int64_t i = 0; i < plan.M; ++i) {
       if (!plan.visible[i]) {  // the outputs are not cleared by the caller: write the zeros
         for (int c = 0; c < 3; ++c) gi.means[3 * i + c] = 0.0f;

@@ -51,7 +51,7 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
 
   // In index order, scattering to compositing order: the reads (a dozen arrays) stay
   // sequential and only the packed record is written at a random place.
-#pragma omp parallel for schedule(static) num_threads(plan.nthreads)
+#pragma omp parallel for schedule(dynamic, 1024) num_threads(plan.nthreads)
   for (int64_t i = 0; i < plan.M; ++i) {
     if (!plan.visible[i]) continue;
     const int64_t s = plan.rank[i];
@@ -82,7 +82,7 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
   const int chunks = kBinChunks;
   const int tx_count = plan.f.tiles_x;
   std::vector<int64_t> counts((size_t)chunks * tiles, 0);  // [chunk][tile]
-#pragma omp parallel for schedule(static) num_threads(plan.nthreads)
+#pragma omp parallel for schedule(dynamic, 1) num_threads(plan.nthreads)
   for (int c = 0; c < chunks; ++c) {
     int64_t* row = counts.data() + (size_t)c * tiles;
     for (int64_t s = n * c / chunks; s < n * (c + 1) / chunks; ++s) {
@@ -104,7 +104,7 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
   }
   plan.tile_offsets[tiles] = running;
   plan.tile_list.resize(running);
-#pragma omp parallel for schedule(static) num_threads(plan.nthreads)
+#pragma omp parallel for schedule(dynamic, 1) num_threads(plan.nthreads)
   for (int c = 0; c < chunks; ++c) {
     int64_t* cursor = counts.data() + (size_t)c * tiles;
     for (int64_t s = n * c / chunks; s < n * (c + 1) / chunks; ++s) {

@@ -137,7 +137,8 @@ void project_all(Plan& plan, const float* opacities) {
   plan.bboxes.resize(4 * M);
   plan.visible.resize(M);
   const double* K = plan.K;
-#pragma omp parallel for schedule(static) num_threads(plan.nthreads)
+// Dynamic chunks: on a shared machine a descheduled thread must not hold half the work.
+#pragma omp parallel for schedule(dynamic, 1024) num_threads(plan.nthreads)
   for (int64_t i = 0; i < M; ++i) {
     double q[4];
     unit_quat(&plan.quats[4 * i], q);

@@ -14,6 +14,8 @@ adc:
   reference_steps: ${model.reference_steps}
   schedule_scale: ${model.schedule_scale}
   min_interval: 10         # the scaled densify interval never drops below this
+  reset_pause: 100         # no densification this many steps after a reset (not scaled: opacity lr is per step)
+  min_reset_every: 200     # the scaled reset interval never drops below this
   clone_scale: 0.01        # x extent: clone at or below, split above
   prune_opacity: 0.05
   reset_opacity: 0.01

@@ -30,15 +30,25 @@ scaled by max_steps / 30000 (:func:`scaled_schedule`):
       and the opacity moments zeroed. (gsplat 1.5.3's DefaultStrategy writes
       ``step % reset_every == 0 & step > 0``, which Python parses as a chained comparison ending
       in ``0 > 0``, so its reset never fires; here it does, and ``DensityState.resets`` counts it.)
+
+Scaling to shorter runs. Start, stop and reset interval scale with the run; the densification
+interval too, but not below ``min_interval`` (10) steps, so that its statistics average enough
+visibilities. What must NOT scale is the time an opacity reset needs to recover: the opacity
+learning rate is per step (Adam moves a logit by about lr = 0.05 per step), and climbing from
+0.01 back over the pruning threshold 0.05 takes ~35 steps. 3DGS leaves 100 (its first
+densification after a reset comes ``densify_every`` = 100 steps later); a naive scaling to a
+3000-step run would leave 10 and prune EVERY surfel. So after each reset densification pauses
+for ``reset_pause`` (100) steps (gsplat's ``pause_refine_after_reset`` idea), and the reset
+interval never drops below ``min_reset_every`` (200) steps.
 ``extent`` is ``system.extent``, the canonical radius the position learning rate also uses.
 
 Screen radius. The fixed camera sees only the poses change between steps, so the screen radius
 of a surfel is computed at pruning time from the projection of ALL active instances (the largest
 over its copies), with 2DGS's definition (half the larger side of the bounding box of the 3 sigma
 splat ellipse, in pixels; :func:`screen_radii`). That needs no per-step radii from the backend and
-judges surfels created by the same densification by their own size. (3DGS's code resets its
-max_radii2D to zero right before pruning, so its screen-size rule never fires; the rule is
-implemented here as the papers describe it.)
+judges surfels created by the same densification by their own size. (In the reference 3DGS
+code, ``densification_postfix`` zeroes ``max_radii2D`` before the pruning reads it, so the
+screen-size rule has no effect there; it is implemented here as the papers describe it.)
 
 All parameter surgery goes through ``moomins.models.optim_ops`` (duplicate, split, remove,
 reset_opacity), which keeps every surfel parameter, its parameter group and its Adam moments
@@ -78,6 +88,8 @@ class DensityConfig:
     reference_steps: int = 30000
     schedule_scale: Any = "auto"  # "auto" (max_steps / reference_steps) or a number
     min_interval: int = 10  # the scaled densify interval never drops below this many steps
+    reset_pause: int = 100  # steps without densification after an opacity reset (not scaled)
+    min_reset_every: int = 200  # the scaled reset interval never drops below this
     clone_scale: float = 0.01  # x extent: clone at or below, split above
     prune_opacity: float = 0.05
     reset_opacity: float = 0.01
@@ -95,13 +107,21 @@ class Schedule:
     densify_until: int
     densify_every: int
     reset_every: int
+    reset_pause: int = 0
+
+    def paused(self, step: int) -> bool:
+        """True in the ``reset_pause`` steps strictly after an opacity reset (the reset step itself
+        densifies first, as 3DGS does at 3000)."""
+        last = (step // self.reset_every) * self.reset_every
+        return 0 < last < self.densify_until and 0 < step - last < self.reset_pause
 
 
 def scaled_schedule(config: DensityConfig, max_steps: int) -> Schedule:
     """The 2DGS schedule (500, 15000, 100, 3000 of 30k steps) scaled to ``max_steps``.
 
     Start, stop and reset interval scale with the run; the densification interval too but never
-    below ``min_interval`` (fewer steps would give statistics too few visibilities to average).
+    below ``min_interval``; the reset interval never below ``min_reset_every``; the pause after a
+    reset does not scale (see the module docstring).
     """
     scale = config.schedule_scale
     scale = max_steps / float(config.reference_steps) if scale in (None, "auto") else float(scale)
@@ -110,7 +130,8 @@ def scaled_schedule(config: DensityConfig, max_steps: int) -> Schedule:
         densify_from=int(round(config.densify_from * scale)),
         densify_until=int(round(config.densify_until * scale)),
         densify_every=every,
-        reset_every=max(every, int(round(config.reset_every * scale))),
+        reset_every=max(every, int(config.min_reset_every), int(round(config.reset_every * scale))),
+        reset_pause=int(config.reset_pause),
     )
 
 
@@ -263,6 +284,7 @@ class DensityControl(L.Callback):
         self.schedule = scaled_schedule(config, max_steps)
         self.state: Optional[DensityState] = None
         self.generator = torch.Generator().manual_seed(int(config.seed) + 101)
+        self._warned = False
 
     def _ensure_state(self, system: Any) -> DensityState:
         n = system.surfels.n
@@ -292,8 +314,12 @@ class DensityControl(L.Callback):
         means2d = render.get("means2d")
         if means2d is not None and means2d.grad is not None and render.get("n_canonical") == system.surfels.n:
             accumulate(state, means2d.grad, render["visible"], render["canonical_index"], self.config.mode)
+        elif not self._warned:
+            # Without the positional gradient ADC can only prune; say so once rather than silently.
+            log.warning("adc: step %d has no means2d gradient of the current surfels to accumulate", step)
+            self._warned = True
         events: dict[str, int] = {}
-        if step > s.densify_from and step % s.densify_every == 0:
+        if step > s.densify_from and step % s.densify_every == 0 and not s.paused(step):
             # 3DGS: the world/screen size pruning starts after the first opacity reset.
             events.update(densify_and_prune(system, state, self.config, prune_big=step > s.reset_every,
                                             generator=self.generator))

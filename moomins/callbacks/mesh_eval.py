@@ -75,9 +75,23 @@ class MeshEvaluator:
             out.update(chamfer=chamfer.d_c, chamfer_est_to_gt=chamfer.est_to_gt,
                        chamfer_gt_to_est=chamfer.gt_to_est)
         out["mesh_seconds"] = time.perf_counter() - started
+        _log_scalars(system, stage, out)
         log.info("mesh at %s: %d vertices, %d faces%s (%.1f s)", stage, out["mesh_vertices"], out["mesh_faces"],
                  f", d_c {out['chamfer']:.4g}" if out["chamfer"] is not None else "", out["mesh_seconds"])
         return out
+
+
+def _log_scalars(system: Any, stage: str, out: dict[str, Any]) -> None:
+    """TensorBoard scalars mesh_<stage>/{vertices, faces, seconds, chamfer*} where a logger exists."""
+    try:
+        logger = system.logger
+    except Exception:  # noqa: BLE001 - outside a Trainer
+        logger = None
+    if logger is None:
+        return
+    values = {f"mesh_{stage}/{key.replace('mesh_', '')}": float(value) for key, value in out.items()
+              if value is not None}
+    logger.log_metrics(values, step=int(getattr(system, "global_step", 0)))
 
 
 def mesh_options(cfg: Any) -> MeshOptions:

@@ -193,7 +193,10 @@ def test_schedule_scales_with_the_run_and_keeps_a_minimum_interval() -> None:
     short = scaled_schedule(DensityConfig(), 3000)
     assert (short.densify_from, short.densify_until, short.densify_every, short.reset_every) == (50, 1500, 10, 300)
     tiny = scaled_schedule(DensityConfig(), 300)
-    assert tiny.densify_every == 10 and tiny.reset_every == 30 and tiny.densify_from == 5
+    assert tiny.densify_every == 10 and tiny.densify_from == 5
+    # The reset needs ~100 absolute steps to recover (the opacity lr is per step): never < 200.
+    assert tiny.reset_every == 200 and tiny.reset_pause == 100
+    assert [full.paused(k) for k in (3000, 3001, 3099, 3100, 15000 + 50)] == [False, True, True, False, False]
 
 
 def test_callback_resets_opacity_on_schedule_and_zeroes_its_moments() -> None:
@@ -223,7 +226,8 @@ def test_callback_resets_opacity_on_schedule_and_zeroes_its_moments() -> None:
             # the other groups' moments are untouched
             assert float(system.optimizer.state[system.surfels.params["means"]]["exp_avg"].abs().sum()) > 0
     assert resets_seen == [300, 600] and callback.state.resets == 2
-    assert densify_steps == list(range(60, 701, 10))
+    # Densification pauses for 100 steps after each reset (the reset step densifies first).
+    assert densify_steps == list(range(60, 301, 10)) + list(range(400, 601, 10)) + [700]
     assert system.surfels.n == 3
     # After densify_until nothing more happens.
     assert callback.after_step(system, 1500) == {}

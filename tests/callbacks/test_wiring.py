@@ -63,8 +63,8 @@ def test_a_short_run_densifies_checks_instances_logs_images_and_writes_meshes(ti
     # Small everywhere: the system's steps dominate. Mesh accuracy is tested in tests/eval.
     cfg = _cfg(tiny_die_scene_dir, "trainer.max_steps=12", "trainer.enable_progress_bar=false",
                "model.surfels.count=200", "trainer.log_every_n_steps=2",
-               # densify at step 10; no opacity reset (the final mesh needs opaque surfels)
-               "callbacks.adc.schedule_scale=0.01", "callbacks.adc.reset_every=10000000",
+               # densify at step 10 (no opacity reset: the scaled interval is at least 200 steps)
+               "callbacks.adc.schedule_scale=0.01",
                "callbacks.instance_removal.at_fractions=[]", "callbacks.instance_removal.steps=[8]",
                "callbacks.image_logging.every_n_steps=6", "callbacks.mesh_eval.icp=false",
                "callbacks.mesh_eval.mesh.n_views=8", "callbacks.mesh_eval.mesh.resolution=32",
@@ -82,3 +82,15 @@ def test_a_short_run_densifies_checks_instances_logs_images_and_writes_meshes(ti
     assert {"adc/surfels", "adc/cloned", "adc/split", "adc/pruned", "removal/sigma_r"} <= scalars, scalars
     assert len(values["adc/surfels"]) == 1
     assert {f"images/{name}" for name in ("target", "render", "error", "instance_error", "alpha", "normals")} <= images
+
+
+def test_progress_bar_shows_step_loss_surfels_and_mre_once_known() -> None:
+    from types import SimpleNamespace
+
+    bar = MooMInsProgressBar()
+    trainer = SimpleNamespace(loggers=[], global_step=120,
+                              progress_bar_metrics={"loss/total": 0.25, "surfels": 2048.0})
+    module = SimpleNamespace()
+    assert bar.get_metrics(trainer, module) == {"step": 120, "loss": 0.25, "surfels": 2048}
+    module.progress_mre = 3.14159
+    assert bar.get_metrics(trainer, module)["mre"] == "3.142"

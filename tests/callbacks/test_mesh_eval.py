@@ -1,0 +1,59 @@
+"""The mesh evaluator: writes the mesh and measures d_c in GT units through the pose alignment,
+which maps the ESTIMATED object frame into the GT object frame (x_gt = s R x_est + t)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from moomins.callbacks.mesh_eval import MeshEvaluator
+from moomins.eval.mesh import MeshOptions
+from moomins.geometry import axis_angle_to_matrix
+from moomins.models.surfels import CanonicalSurfels
+from tests.eval.test_mesh import cube_surfels
+
+HALF = np.array([1.0, 0.8, 0.6])  # an asymmetric box: a wrong rotation or direction shows
+
+
+class _System:
+    def __init__(self) -> None:
+        means, quats, scales, opacities = cube_surfels(1.0, 14)
+        means = means * torch.tensor(HALF, dtype=torch.float32)
+        self.surfels = CanonicalSurfels(means, quats, torch.log(scales * 0.8), torch.logit(opacities),
+                                        torch.zeros(len(means), 1), torch.zeros(len(means), 1))
+        self.global_step = 0
+
+
+def _gt_and_alignment() -> tuple[object, tuple]:
+    import trimesh
+
+    s = 2.5
+    R = axis_angle_to_matrix(torch.tensor([0.4, -0.3, 0.5], dtype=torch.float64)).numpy()
+    t = np.array([10.0, -5.0, 3.0])
+    gt = trimesh.creation.box(extents=2 * HALF)
+    vertices, faces = trimesh.remesh.subdivide_to_size(gt.vertices, gt.faces, max_edge=0.05)
+    return trimesh.Trimesh(s * vertices @ R.T + t, faces), (s, R, t)
+
+
+def test_chamfer_through_the_alignment_is_small_in_gt_units_and_the_mesh_is_written(tmp_path: Path) -> None:
+    gt, alignment = _gt_and_alignment()
+    options = MeshOptions(n_views=60, resolution=64, voxels_per_radius=30)  # coarse: frames are the point
+    evaluator = MeshEvaluator(tmp_path, gt_mesh=gt, options=options, icp=False)
+    system = _System()
+    out = evaluator(system, "final", alignment)
+    s = alignment[0]
+    assert (tmp_path / "mesh.ply").is_file() and out["mesh_faces"] > 1000
+    # GT units: 3 % of the GT box's half length (s x 1.0); a wrong direction, rotation or scale of
+    # the alignment would put the meshes apart by about the box's size.
+    assert out["chamfer"] is not None and out["chamfer"] < 0.03 * s, out
+    assert out["chamfer_est_to_gt"] < 0.03 * s and out["chamfer_gt_to_est"] < 0.03 * s
+    # A stage that is not configured does nothing.
+    assert MeshEvaluator(tmp_path, gt_mesh=gt, options=options, stages=("final",))(system, "init", alignment) == {}
+
+
+def test_without_gt_mesh_only_the_mesh_is_made(tmp_path: Path) -> None:
+    out = MeshEvaluator(tmp_path, options=MeshOptions(n_views=60, resolution=32, voxels_per_radius=15))(
+        _System(), "init", None)
+    assert out["chamfer"] is None and out["mesh_faces"] > 0 and (tmp_path / "mesh_init.ply").is_file()

@@ -1,0 +1,144 @@
+"""COLMAP (pycolmap) as the incremental mapper of the instances' virtual cameras.
+
+Every instance is one image of ONE shared PINHOLE camera with the photo's K, held fixed (the
+photo is calibrated; refining focal length from objects 4-6 degrees wide only absorbs the
+weak-perspective ambiguity). Keypoints come from :mod:`moomins.init.features` in full-frame
+coordinates and matches from :mod:`moomins.init.matching`; they are written into a fresh
+database, verified with COLMAP's two-view geometry (essential / fundamental / homography),
+and mapped with the incremental pipeline. Every model COLMAP returns is kept.
+
+Mapper options (:func:`mapper_options`), each changed from COLMAP's default for a reason:
+
+- ``ba_refine_focal_length``, ``ba_refine_extra_params``, ``abs_pose_refine_*`` = False: K is
+  known; PINHOLE has no extra parameters anyway.
+- ``min_model_size`` = 3 (default 10): objects lying upside up and upside down form separate
+  view groups; the default silently drops the smaller ones.
+- ``init_min_num_inliers`` = 30 (100), ``abs_pose_min_num_inliers`` = 12 (30),
+  ``min_num_matches`` = 8 (15): an instance of 40-70 px has 100-400 keypoints in all.
+- ``ignore_two_view_tracks`` = False (True): with a few dozen images most points are seen twice.
+- ``init_min_tri_angle`` = 8 (16): pairs of instances differ by large rotations, but those are
+  the pairs with the fewest matches; a smaller angle lets the mapper start from a well-matched
+  pair (the flip check and the later bundle adjustment decide what is kept).
+- ``random_seed`` = the run's seed and one thread: runs are reproducible.
+
+``plain=True`` (``init=sfm_plain``, the paper's variant) keeps COLMAP's defaults except what a
+fixed calibrated camera requires (the focal length and extra parameters are not refined) and
+``min_model_size``, documented in conf/init/sfm_plain.yaml.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from moomins.errors import BackendUnavailableError
+from moomins.init.features import InstanceFeatures
+from moomins.init.model import COLMAP_OFFSET, SfMModel, colmap_camera, from_reconstruction
+
+log = logging.getLogger(__name__)
+
+
+def _pycolmap() -> Any:
+    try:
+        import pycolmap
+    except ImportError:
+        raise BackendUnavailableError("init=sfm needs pycolmap (pip install pycolmap); or use "
+                                      "init=gt_noise on a scene with ground truth") from None
+    pycolmap.logging.minloglevel = 2  # COLMAP's INFO lines would flood the run log
+    return pycolmap
+
+
+@dataclass
+class MapperSettings:
+    """The options of :func:`mapper_options` that the configs expose."""
+
+    min_model_size: int = 3
+    init_min_num_inliers: int = 30
+    abs_pose_min_num_inliers: int = 12
+    min_num_matches: int = 8
+    init_min_tri_angle: float = 8.0
+    ignore_two_view_tracks: bool = False
+    plain: bool = False
+
+
+def mapper_options(settings: MapperSettings, seed: int) -> Any:
+    """IncrementalPipelineOptions (see the module docstring for every change)."""
+    pycolmap = _pycolmap()
+    options = pycolmap.IncrementalPipelineOptions()
+    options.ba_refine_focal_length = False
+    options.ba_refine_extra_params = False
+    options.ba_refine_principal_point = False
+    options.mapper.abs_pose_refine_focal_length = False
+    options.mapper.abs_pose_refine_extra_params = False
+    options.extract_colors = False  # colours come from the photo (features), not image files
+    options.multiple_models = True
+    options.min_model_size = int(settings.min_model_size)
+    options.random_seed = int(seed)
+    options.num_threads = 1
+    options.mapper.random_seed = int(seed)
+    options.mapper.num_threads = 1
+    if not settings.plain:
+        options.min_num_matches = int(settings.min_num_matches)
+        options.mapper.init_min_num_inliers = int(settings.init_min_num_inliers)
+        options.mapper.abs_pose_min_num_inliers = int(settings.abs_pose_min_num_inliers)
+        options.mapper.init_min_tri_angle = float(settings.init_min_tri_angle)
+        options.triangulation.ignore_two_view_tracks = bool(settings.ignore_two_view_tracks)
+    return options
+
+
+def instance_name(j: int) -> str:
+    return f"instance_{j:05d}"
+
+
+def write_database(path: Path, K: np.ndarray, width: int, height: int,
+                   features: list[InstanceFeatures], matches: dict[tuple[int, int], np.ndarray],
+                   ) -> tuple[dict[tuple[int, int], np.ndarray], dict[str, int]]:
+    """Fresh database with one camera, an image per instance, keypoints, matches and verified
+    two-view geometries. Returns the verified inlier matches and {image name: instance}."""
+    pycolmap = _pycolmap()
+    camera = colmap_camera(K, width, height)
+    verified: dict[tuple[int, int], np.ndarray] = {}
+    names = {}
+    with pycolmap.Database.open(str(path)) as db:
+        camera_id = db.write_camera(camera)
+        image_ids = []
+        for j, f in enumerate(features):
+            image_id = db.write_image(pycolmap.Image(name=instance_name(j), camera_id=camera_id))
+            image_ids.append(image_id)
+            names[instance_name(j)] = j
+            db.write_keypoints(image_id, (f.xy + COLMAP_OFFSET).astype(np.float32).reshape(-1, 2))
+        options = pycolmap.TwoViewGeometryOptions()
+        for (i, j), m in matches.items():
+            m32 = np.ascontiguousarray(m, dtype=np.uint32)
+            db.write_matches(image_ids[i], image_ids[j], m32)
+            geometry = pycolmap.estimate_two_view_geometry(
+                camera, features[i].xy + COLMAP_OFFSET, camera, features[j].xy + COLMAP_OFFSET, m32, options)
+            db.write_two_view_geometry(image_ids[i], image_ids[j], geometry)
+            inliers = np.asarray(geometry.inlier_matches, np.int64).reshape(-1, 2)
+            if len(inliers):
+                verified[(i, j)] = inliers
+    return verified, names
+
+
+def run_mapper(K: np.ndarray, width: int, height: int, features: list[InstanceFeatures],
+               matches: dict[tuple[int, int], np.ndarray], settings: MapperSettings, seed: int,
+               work_dir: Path | None = None) -> tuple[list[SfMModel], dict[tuple[int, int], np.ndarray]]:
+    """Every model of COLMAP's incremental mapping (largest first) and the verified matches."""
+    pycolmap = _pycolmap()
+    with tempfile.TemporaryDirectory(prefix="moomins_sfm_", dir=work_dir) as tmp:
+        tmp_path = Path(tmp)
+        verified, names = write_database(tmp_path / "database.db", K, width, height, features, matches)
+        if not verified:
+            return [], verified
+        (tmp_path / "sparse").mkdir()
+        reconstructions = pycolmap.incremental_mapping(
+            str(tmp_path / "database.db"), str(tmp_path), str(tmp_path / "sparse"),
+            mapper_options(settings, seed))
+        models = [from_reconstruction(r, names, f"colmap model {k}") for k, r in sorted(reconstructions.items())]
+    models.sort(key=lambda m: (-len(m.R), -m.num_points))
+    return models, verified

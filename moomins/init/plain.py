@@ -1,0 +1,89 @@
+"""``init=sfm_plain``: the paper's SfM step as COLMAP runs it, the baseline.
+
+J masked full images (the instance's pixels, black elsewhere) of one shared PINHOLE camera
+with the photo's K; COLMAP's SIFT, exhaustive matching with its geometric verification, and
+incremental mapping. Options changed from COLMAP's defaults (each a config key of
+conf/init/sfm_plain.yaml):
+
+- the camera is PINHOLE with fixed, known intrinsics (the photo is calibrated): focal length,
+  principal point and extra parameters are not refined (``ba_refine_*`` and
+  ``abs_pose_refine_*`` False);
+- a single camera for all images (``camera_mode=SINGLE``);
+- one thread and the run's seed, for reproducible runs.
+
+Everything else (SIFT peak threshold, ratio 0.8, cross check, ``min_model_size=10``,
+``init_min_num_inliers=100``, ...) is COLMAP's default; ``mapper.*`` keys override mapper
+options for the "relaxed" variants. The largest model is the result; instances it does not
+register get the fallback guess of :mod:`moomins.init.guess` (flagged in the report).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import Path
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+from moomins.init.colmap import MapperSettings, _pycolmap, instance_name, mapper_options
+from moomins.init.model import COLMAP_OFFSET, SfMModel, from_reconstruction
+
+
+def masked_images(image: np.ndarray, masks: np.ndarray, folder: Path) -> list[str]:
+    """Write one PNG per instance (black outside its mask); returns the file names."""
+    names = []
+    rgb = image if image.shape[2] == 3 else np.repeat(image, 3, axis=2)
+    eight = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+    for j, mask in enumerate(masks):
+        name = instance_name(j) + ".png"
+        out = np.where(mask[..., None], eight, 0).astype(np.uint8)
+        cv2.imwrite(str(folder / name), cv2.cvtColor(out, cv2.COLOR_RGB2BGR))
+        names.append(name)
+    return names
+
+
+def run_plain(image: np.ndarray, K: np.ndarray, masks: np.ndarray, cfg: Mapping[str, Any],
+              seed: int, work_dir: str | None = None) -> tuple[list[SfMModel], dict[str, Any]]:
+    """COLMAP's own pipeline on the masked images: every model (largest first) and counts."""
+    pycolmap = _pycolmap()
+    H, W = image.shape[:2]
+    with tempfile.TemporaryDirectory(prefix="moomins_sfm_plain_", dir=work_dir) as tmp:
+        root = Path(tmp)
+        images = root / "images"
+        images.mkdir()
+        names = masked_images(image, masks, images)
+        database = root / "database.db"
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = ",".join(f"{v:.10g}" for v in
+                                        (K[0, 0], K[1, 1], K[0, 2] + COLMAP_OFFSET, K[1, 2] + COLMAP_OFFSET))
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.num_threads = 1
+        sift = dict(cfg.get("sift") or {})
+        for key, value in sift.items():
+            setattr(extraction.sift, key, value)
+        pycolmap.extract_features(str(database), str(images), image_names=names,
+                                  camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction, device=pycolmap.Device.cpu)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = 1
+        pycolmap.match_exhaustive(str(database), matching_options=matching, device=pycolmap.Device.cpu)
+        with pycolmap.Database.open(str(database)) as db:
+            keypoints = int(db.num_keypoints())
+            verified_pairs = int(db.num_verified_image_pairs())
+            inlier_matches = int(db.num_inlier_matches())
+        (root / "sparse").mkdir()
+        settings = MapperSettings(plain=True, min_model_size=int(cfg.get("min_model_size", 10)))
+        options = mapper_options(settings, seed)
+        for key, value in dict(cfg.get("mapper") or {}).items():
+            target = options.mapper if hasattr(options.mapper, key) else (
+                options.triangulation if hasattr(options.triangulation, key) else options)
+            setattr(target, key, value)
+        reconstructions = pycolmap.incremental_mapping(str(database), str(images), str(root / "sparse"), options)
+        lookup = {name: j for j, name in enumerate(names)}
+        models = [from_reconstruction(r, lookup, f"colmap model {k}") for k, r in sorted(reconstructions.items())]
+    models.sort(key=lambda m: (-len(m.R), -m.num_points))
+    stats = {"keypoints": keypoints, "verified_pairs": verified_pairs, "inlier_matches": inlier_matches,
+             "keypoints_per_instance": keypoints / max(len(masks), 1)}
+    return models, stats

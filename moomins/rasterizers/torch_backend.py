@@ -12,8 +12,12 @@ The per-surfel parameters handed to step 3 (the homogeneous-plane intersection w
 the projected centre, see ``torch_composite``) are built here with autograd, so gradients reach
 means, quats, scales, opacities, features, the background and ``means2d`` through ordinary torch.
 
-Memory: a block holds at most ``memory_budget_mb`` worth of per-pair temporaries; what the
-forward keeps for the backward is per pixel and per (surfel, tile) entry, never per pair.
+Memory: the blocks in flight hold at most ``memory_budget_mb`` worth of per-pair temporaries
+(shared by the CPU worker threads, see ``torch_parallel``); what the forward keeps for the
+backward is per pixel and per (surfel, tile) entry, never per pair.
+
+Threads: on CPU, chunks of tiles run on ``torch.get_num_threads()`` worker threads with torch's
+intra-op threads set to 1 for the duration of the call (see ``torch_parallel`` for why).
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from torch import Tensor
 from moomins.rasterizers.base import RasterOutput, check_inputs
 from moomins.rasterizers.projection import ProjectedSurfels, project_surfels
 from moomins.rasterizers.torch_binning import TileBins, bin_surfels
+from moomins.rasterizers.torch_parallel import ChunkWorkers, IntraOpGate
 from moomins.rasterizers.torch_composite import (
     N_GEO,
     CompositeResult,
@@ -69,18 +74,25 @@ def rasterize_torch(
     check_inputs(means, quats, scales, opacities, features, K, width, height, background, near, far)
     width, height = int(width), int(height)
     dtype = means.dtype
-    proj = project_surfels(means, quats, scales, opacities, K, width, height, near, far)
-    geo = _geo_params(proj)
-    normals = proj.normals
-    vals = torch.cat([features.to(dtype), normals], 1)
-    vals = torch.cat([vals, vals.new_zeros(1, vals.shape[1])], 0)  # the dummy surfel's row
-    bins = bin_surfels(proj, width, height, tile)
     itemsize = torch.finfo(dtype).bits // 8
-    pairs_per_block = max(1, int(memory_budget_mb * 2**20 / (_TEMPORARIES_PER_PAIR * itemsize)))
     bg = background.to(dtype) if background is not None else None
     meta: dict[str, Any] = {}
-    outs = _Composite.apply(geo, vals, bg, bins, (width, height, near, far, block, pairs_per_block,
-                                                  features.shape[1]), meta)
+    # The projection's autograd backward runs between these gates with one intra-op thread.
+    gate = IntraOpGate(means.device)
+    means, quats, scales, opacities, features = gate.inputs(means, quats, scales, opacities, features)
+    with ChunkWorkers(means.device) as workers:
+        proj = project_surfels(means, quats, scales, opacities, K, width, height, near, far)
+        gate.watch(proj.means2d)
+        geo = _geo_params(proj)
+        vals = torch.cat([features.to(dtype), proj.normals], 1)
+        vals = torch.cat([vals, vals.new_zeros(1, vals.shape[1])], 0)  # the dummy surfel's row
+        geo, vals = gate.outputs(geo, vals)
+        bins = bin_surfels(proj, width, height, tile, workers)
+        # The budget is shared by the workers (each holds one block's buffers at a time).
+        per_worker = memory_budget_mb / workers.workers
+        pairs_per_block = max(1, int(per_worker * 2**20 / (_TEMPORARIES_PER_PAIR * itemsize)))
+        setup = (width, height, near, far, block, pairs_per_block, features.shape[1])
+        outs = _Composite.apply(geo, vals, bg, bins, setup, meta, workers)
     feat, alpha, normal, depth, median, distortion = outs
     return RasterOutput(
         features=feat, alpha=alpha, normal=normal, depth=depth, median_depth=median,
@@ -122,9 +134,9 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: Any, geo: Tensor, vals: Tensor, background: Optional[Tensor], bins: TileBins,
-                setup: tuple, meta: dict) -> tuple[Tensor, ...]:
+                setup: tuple, meta: dict, workers: ChunkWorkers) -> tuple[Tensor, ...]:
         width, height, near, far, block, pairs_per_block, n_feat = setup
-        res, schedule = composite_forward(geo, vals, bins, near, far, block, pairs_per_block)
+        res, schedule = composite_forward(geo, vals, bins, near, far, block, pairs_per_block, workers)
         meta["n_pairs"] = res.n_pairs
         ctx.save_for_backward(geo, vals, background)
         ctx.state = (bins, res, schedule, setup)
@@ -147,31 +159,32 @@ class _Composite(torch.autograd.Function):
     def backward(ctx: Any, g_feat: Tensor, g_alpha: Tensor, g_normal: Tensor, g_depth: Tensor,
                  g_median: Tensor, g_dist: Tensor) -> tuple[Optional[Tensor], ...]:
         geo, vals, background = ctx.saved_tensors
-        bins, res, schedule, setup = ctx.state
-        width, height, near, far, block, _, n_feat = setup
+        with ChunkWorkers(geo.device) as workers:
+            bins, res, schedule, setup = ctx.state
+            width, height, near, far, block, _, n_feat = setup
 
-        def tiles(img: Optional[Tensor], channels: int) -> Tensor:
-            if img is None:
-                return torch.zeros(schedule.tiles.shape[0], bins.tile ** 2, channels,
-                                   dtype=geo.dtype, device=geo.device)
-            return _from_image(img, schedule, bins)
+            def tiles(img: Optional[Tensor], channels: int) -> Tensor:
+                if img is None:
+                    return torch.zeros(schedule.tiles.shape[0], bins.tile ** 2, channels,
+                                       dtype=geo.dtype, device=geo.device)
+                return _from_image(img, schedule, bins)
 
-        g_f = tiles(g_feat, n_feat)
-        g_n = tiles(g_normal, 3)
-        grads = {
-            "values": torch.cat([g_f, g_n], -1),
-            "alpha": tiles(g_alpha, 1)[..., 0],
-            "depth": tiles(g_depth, 1)[..., 0],
-            "median": tiles(g_median, 1)[..., 0],
-            "distortion": tiles(g_dist, 1)[..., 0],
-        }
-        coef = (g_f * background).sum(-1) if background is not None else None
-        grad_geo, grad_vals = composite_backward(geo, vals, bins, schedule, res, grads, coef,
-                                                 near, far, block)
-        grad_bg = None
-        if background is not None and ctx.needs_input_grad[2] and g_feat is not None:
-            grad_bg = (ctx.t_final_image * g_feat).sum((0, 1))
-        return grad_geo, grad_vals, grad_bg, None, None, None
+            g_f = tiles(g_feat, n_feat)
+            g_n = tiles(g_normal, 3)
+            grads = {
+                "values": torch.cat([g_f, g_n], -1),
+                "alpha": tiles(g_alpha, 1)[..., 0],
+                "depth": tiles(g_depth, 1)[..., 0],
+                "median": tiles(g_median, 1)[..., 0],
+                "distortion": tiles(g_dist, 1)[..., 0],
+            }
+            coef = (g_f * background).sum(-1) if background is not None else None
+            grad_geo, grad_vals = composite_backward(geo, vals, bins, schedule, res, grads, coef,
+                                                     near, far, block, workers)
+            grad_bg = None
+            if background is not None and ctx.needs_input_grad[2] and g_feat is not None:
+                grad_bg = (ctx.t_final_image * g_feat).sum((0, 1))
+            return grad_geo, grad_vals, grad_bg, None, None, None, None
 
 
 def _to_image(x: Tensor, schedule: Schedule, bins: TileBins, width: int, height: int,

@@ -16,11 +16,13 @@ pairs inside a listed tile that cannot contribute are rejected later by the exac
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import torch
 from torch import Tensor
 
 from moomins.rasterizers.projection import ProjectedSurfels
+from moomins.rasterizers.torch_parallel import ChunkWorkers
 
 # Widening of the solved row intervals, in pixels: absorbs float rounding of the closed form.
 INTERVAL_MARGIN_PX = 0.05
@@ -49,13 +51,15 @@ class TileBins:
         return int(self.surfel_ids.shape[0])
 
 
-def bin_surfels(proj: ProjectedSurfels, width: int, height: int, tile: int = 4) -> TileBins:
-    """Tile lists of the visible surfels of ``proj`` (see the module docstring)."""
+def bin_surfels(proj: ProjectedSurfels, width: int, height: int, tile: int = 4,
+                workers: Optional[ChunkWorkers] = None) -> TileBins:
+    """Tile lists of the visible surfels of ``proj`` (see the module docstring); chunks of
+    surfels are solved on ``workers`` (default: the calling thread)."""
     device = proj.bboxes.device
     tiles_x, tiles_y = -(-width // tile), -(-height // tile)
     # Spans come out in compositing order (surfel rank, then tile row), so a stable sort of the
     # entries by tile id leaves every tile's list in compositing order.
-    surfel, tile_row, tx0, tx1 = _tile_row_spans(proj, tile)
+    surfel, tile_row, tx0, tx1 = _tile_row_spans(proj, tile, workers)
     lengths = tx1 - tx0
     span_of_entry = repeat_index(lengths)
     first_entry = torch.cumsum(lengths, 0) - lengths
@@ -92,7 +96,8 @@ def repeat_index(lengths: Tensor) -> Tensor:
 _BIN_CHUNK = 4096
 
 
-def _tile_row_spans(proj: ProjectedSurfels, tile: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _tile_row_spans(proj: ProjectedSurfels, tile: int,
+                    workers: Optional[ChunkWorkers] = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Per visible surfel (in compositing order) and tile row it reaches: tile columns [tx0, tx1).
 
     Returns (surfel, tile_row, tx0, tx1), each (S,) int64, in compositing order then tile row.
@@ -105,8 +110,11 @@ def _tile_row_spans(proj: ProjectedSurfels, tile: int) -> tuple[Tensor, Tensor, 
     ids = order.index_select(0, keep)  # visible surfels in compositing order
     box = box_all.index_select(0, keep).T.contiguous()  # (4, S): x0, y0, x1, y1
     coef = _row_coefficients(proj, ids)  # (9, S) float64
-    parts = [_spans_of(ids[i:i + _BIN_CHUNK], box[:, i:i + _BIN_CHUNK], coef[:, i:i + _BIN_CHUNK], tile)
-             for i in range(0, ids.shape[0], _BIN_CHUNK)]
+    def spans(i: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        return _spans_of(ids[i:i + _BIN_CHUNK], box[:, i:i + _BIN_CHUNK], coef[:, i:i + _BIN_CHUNK], tile)
+
+    starts = range(0, ids.shape[0], _BIN_CHUNK)
+    parts = workers.map(spans, starts) if workers is not None else [spans(i) for i in starts]
     if not parts:
         empty = torch.zeros(0, dtype=torch.int64, device=order.device)
         return empty, empty, empty, empty

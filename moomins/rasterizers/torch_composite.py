@@ -42,6 +42,7 @@ from torch import Tensor
 
 from moomins.rasterizers.base import ALPHA_MAX, ALPHA_MIN, MEDIAN_T, PARALLEL_RATIO, T_STOP
 from moomins.rasterizers.torch_binning import TileBins
+from moomins.rasterizers.torch_parallel import ChunkWorkers
 
 GEO_COLUMNS = ("A00", "A01", "A10", "A11", "A20", "A21", "qzc", "det", "cx", "cy", "zc", "opacity")
 N_GEO = len(GEO_COLUMNS)
@@ -56,16 +57,23 @@ def dummy_geo_row(dtype: torch.dtype, device: torch.device) -> Tensor:
     return row
 
 
+Block = tuple[Tensor, int, Tensor]  # positions (n,) into Schedule.tiles, list start, T at start (n,P)
+
+
 @dataclass
 class Schedule:
     """The blocks the forward pass evaluated, replayed in reverse by the backward pass.
 
     tiles (K,) int64: the non-empty tile ids; per-pixel results are indexed by position in it.
-    blocks: per block (positions (n,) into ``tiles``, list start, T at block start (n,P)).
+    chunks: per chunk of tiles, its blocks in evaluation order (chunks are independent).
     """
 
     tiles: Tensor
-    blocks: list[tuple[Tensor, int, Tensor]]
+    chunks: list[list[Block]]
+
+    @property
+    def blocks(self) -> list[Block]:
+        return [b for chunk in self.chunks for b in chunk]
 
 
 @dataclass
@@ -117,8 +125,10 @@ class _Entries:
                else torch.zeros_like(entry))
         self.ids = torch.where(valid, ids, torch.full_like(ids, dummy))
         n = tiles.shape[0]
-        self.geo = geo.index_select(0, self.ids.view(-1)).view(n, length, N_GEO)
-        self.col = {name: self.geo[..., i] for i, name in enumerate(GEO_COLUMNS)}
+        # (N_GEO, n, L), each column contiguous: the per-entry arithmetic then runs on plain
+        # contiguous arrays (strided column views made those small ops several times slower).
+        self.cols = geo.index_select(0, self.ids.view(-1)).T.contiguous().view(N_GEO, n, length)
+        self.col = {name: self.cols[i] for i, name in enumerate(GEO_COLUMNS)}
         t = bins.tile
         tile_x = (tiles % bins.tiles_x) * t
         tile_y = torch.div(tiles, bins.tiles_x, rounding_mode="floor") * t
@@ -205,13 +215,15 @@ def _last_nonzero(mask: Tensor, iota: Tensor) -> Tensor:
 
 
 def composite_forward(geo: Tensor, vals: Tensor, bins: TileBins, near: float, far: float,
-                      block: int, pairs_per_block: int) -> tuple[CompositeResult, Schedule]:
+                      block: int, pairs_per_block: int,
+                      workers: Optional[ChunkWorkers] = None) -> tuple[CompositeResult, Schedule]:
     """Composite every non-empty tile. ``geo`` (M+1, N_GEO) and ``vals`` (M+1, C) end with the
-    dummy surfel's row."""
+    dummy surfel's row. Chunks of tiles run on ``workers`` (default: the calling thread)."""
     dtype, device = geo.dtype, geo.device
     p = bins.tile * bins.tile
     tiles = torch.nonzero(bins.counts > 0).squeeze(1)
-    # Longest lists first: a chunk then holds tiles of similar length, so padding stays small.
+    # Longest lists first: a chunk then holds tiles of similar length, so padding stays small,
+    # and the heavy chunks start first.
     tiles = tiles[torch.sort(bins.counts[tiles], descending=True, stable=True).indices]
     k, n_vals = tiles.shape[0], vals.shape[1]
     res = CompositeResult(
@@ -224,38 +236,62 @@ def composite_forward(geo: Tensor, vals: Tensor, bins: TileBins, near: float, fa
         median_pos=torch.full((k, p), -1, dtype=torch.int64, device=device),
         t_final=torch.ones(k, p, dtype=dtype, device=device), n_pairs=0,
     )
-    schedule = Schedule(tiles=tiles, blocks=[])
     chunk = max(1, pairs_per_block // (block * p))
-    ws = _Workspace(min(chunk, max(k, 1)) * block * p, dtype, device)
-    pix = _Pixels(bins.tile, dtype, device)
-    counts = bins.counts[tiles]
-    iota = torch.arange(1, block + 1, dtype=dtype, device=device)[None, :, None]
-    a_below = _threshold_below(ALPHA_MIN, dtype)
-    scale = far / (far - near)
-    tiny = torch.finfo(dtype).tiny
-    for c0 in range(0, k, chunk):
-        pos = torch.arange(c0, min(k, c0 + chunk), device=device)
+    pool = workers or ChunkWorkers(torch.device("cuda") if geo.is_cuda else torch.device("cpu"), 1)
+    ctx = _ForwardContext(geo, vals, bins, tiles, res, near, far, block,
+                          min(chunk, max(k, 1)) * block * p, pool)
+    chunks = pool.map(ctx.run_chunk, range(0, k, chunk))
+    res.n_pairs = sum(n for _, n in chunks)
+    return res, Schedule(tiles=tiles, chunks=[blocks for blocks, _ in chunks])
+
+
+class _ForwardContext:
+    """What every forward chunk shares; ``run_chunk`` may run in any worker thread."""
+
+    def __init__(self, geo: Tensor, vals: Tensor, bins: TileBins, tiles: Tensor,
+                 res: CompositeResult, near: float, far: float, block: int, ws_size: int,
+                 pool: ChunkWorkers) -> None:
+        self.geo, self.vals, self.bins, self.tiles, self.res = geo, vals, bins, tiles, res
+        self.near, self.block, self.pool, self.ws_size = near, block, pool, ws_size
+        self.chunk = max(1, ws_size // (block * bins.tile * bins.tile))
+        dtype, device = geo.dtype, geo.device
+        self.pix = _Pixels(bins.tile, dtype, device)
+        self.counts = bins.counts[tiles]
+        self.iota = torch.arange(1, block + 1, dtype=dtype, device=device)[None, :, None]
+        self.a_below = _threshold_below(ALPHA_MIN, dtype)
+        self.scale = far / (far - near)
+        self.tiny = torch.finfo(dtype).tiny
+
+    def run_chunk(self, c0: int) -> tuple[list[Block], int]:
+        res, geo, block = self.res, self.geo, self.block
+        dtype, device = geo.dtype, geo.device
+        p = self.pix.dx.shape[0]
+        ws = self.pool.local("forward_ws", lambda: _Workspace(self.ws_size, dtype, device))
+        pos = torch.arange(c0, min(self.tiles.shape[0], c0 + self.chunk), device=device)
         st = {name: getattr(res, name).index_select(0, pos) for name in _STATE}
         t_run = torch.ones(pos.shape[0], p, dtype=dtype, device=device)
+        blocks: list[Block] = []
+        n_pairs = 0
         start = 0
         while pos.numel() > 0:
-            ent = _Entries(bins, tiles[pos], start, block, geo)
+            ent = _Entries(self.bins, self.tiles[pos], start, block, geo)
             t_start = t_run
-            pr = _evaluate(ws, ent, pix, near, t_start, a_below)
-            res.n_pairs += pr["w"].numel()
-            schedule.blocks.append((pos, start, t_start))
-            t_run = _accumulate(st, pr, vals.index_select(0, ent.ids.view(-1)).view(*ent.ids.shape, -1),
-                                t_start, start, ws, iota, near, scale, tiny)
+            pr = _evaluate(ws, ent, self.pix, self.near, t_start, self.a_below)
+            n_pairs += pr["w"].numel()
+            blocks.append((pos, start, t_start))
+            vals_e = self.vals.index_select(0, ent.ids.view(-1)).view(*ent.ids.shape, -1)
+            t_run = _accumulate(st, pr, vals_e, t_start, start, ws, self.iota, self.near,
+                                self.scale, self.tiny)
             start += block
-            alive = (counts.index_select(0, pos) > start) & (t_run > 0).any(1)
+            alive = (self.counts.index_select(0, pos) > start) & (t_run > 0).any(1)
             if not bool(alive.all()):
                 done = torch.nonzero(~alive).squeeze(1)
-                for name in _STATE:
+                for name in _STATE:  # chunks own disjoint rows: safe from any thread
                     getattr(res, name).index_copy_(0, pos[done], st[name][done])
                 keep = torch.nonzero(alive).squeeze(1)
                 st = {name: value[keep] for name, value in st.items()}
                 pos, t_run = pos[keep], t_run[keep]
-    return res, schedule
+        return blocks, n_pairs
 
 
 def _accumulate(st: dict[str, Tensor], pr: dict[str, Tensor], vals_e: Tensor, t_start: Tensor,
@@ -300,7 +336,7 @@ def _accumulate(st: dict[str, Tensor], pr: dict[str, Tensor], vals_e: Tensor, t_
 def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Schedule,
                        res: CompositeResult, grads: dict[str, Tensor],
                        background_coef: Optional[Tensor], near: float, far: float,
-                       block: int) -> tuple[Tensor, Tensor]:
+                       block: int, workers: Optional[ChunkWorkers] = None) -> tuple[Tensor, Tensor]:
     """Gradients w.r.t. ``geo`` (M+1, N_GEO) and ``vals`` (M+1, C).
 
     ``grads`` holds per tile pixel (K,P,...) upstream gradients: values (C), alpha, depth,
@@ -326,16 +362,28 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
     }
     carry = (res.t_final * background_coef if background_coef is not None
              else torch.zeros_like(res.alpha))
-    grad_geo_t = torch.zeros(N_GEO, geo.shape[0], dtype=dtype, device=device)
-    grad_vals_t = torch.zeros(vals.shape[1], vals.shape[0], dtype=dtype, device=device)
     pix = _Pixels(bins.tile, dtype, device)
     p = pix.dx.shape[0]
     largest = max((b[0].shape[0] for b in schedule.blocks), default=1)
-    ws = _Workspace(largest * block * p, dtype, device)
     a_below = _threshold_below(ALPHA_MIN, dtype)
     any_median = bool((grads["median"] != 0).any())
+    pool = workers or ChunkWorkers(device, 1)
 
-    for pos, start, t_start in reversed(schedule.blocks):
+    n_cols = N_GEO + vals.shape[1]
+
+    def accumulator() -> Tensor:
+        # One row per surfel, [d geo | d vals]: a scattered entry then touches one or two cache
+        # lines, not one per column (what made index_add_ slow inside the pipeline).
+        return torch.zeros(geo.shape[0], n_cols, dtype=dtype, device=device)
+
+    def run_chunk(blocks: list[Block]) -> None:
+        ws = pool.local("backward_ws", lambda: _Workspace(largest * block * p, dtype, device))
+        grad = pool.local("grads", accumulator)
+        for pos, start, t_start in reversed(blocks):
+            _backward_block(pos, start, t_start, ws, grad)
+
+    def _backward_block(pos: Tensor, start: int, t_start: Tensor, ws: _Workspace,
+                        grad: Tensor) -> None:
         ent = _Entries(bins, schedule.tiles[pos], start, block, geo)
         pr = _evaluate(ws, ent, pix, near, t_start, a_below)
         px = {name: value.index_select(0, pos) for name, value in per_pixel.items()}
@@ -360,13 +408,6 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
         d_alpha = g.mul_(pr["t_incl"]).sub_(suffix).div_(f).mul_(mask)  # (T_excl g - S) / ... see below
         # Direct depth terms: expected depth, distortion through m, median.
         dz = m_dev.mul_(px["g_dm"][:, None, :]).div_(z).div_(z).add_(px["g_zlin"][:, None, :]).mul_(w)
-        if any_median:
-            rel = px["median_pos"] - start
-            hit = (rel >= 0) & (rel < shape[1]) & (px["g_median"] != 0)
-            if bool(hit.any()):
-                iota = torch.arange(shape[1], device=device)[None, :, None]
-                onehot = torch.eq(iota, rel[:, None, :], out=tmp)
-                dz.addcmul_(onehot, (px["g_median"] * hit)[:, None, :])
         stack = ws.get("stack", (7,) + tuple(shape))
         d_rho = torch.mul(alpha, d_alpha, out=ws.get("u_grad", shape)).mul_(-0.5)
         d_rho3 = torch.mul(d_rho, use3, out=stack[3])
@@ -379,20 +420,76 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
         torch.mul(dz3, rq, out=stack[4])
         torch.mul(pr["gauss"], d_alpha, out=stack[5])
         torch.sub(dz, dz3, out=stack[6])
-        sums = (stack.view(7, -1, p) @ pix.basis).view(7, *ent.ids.shape, 3)
-        s1 = sums[..., 2]
-        sx = sums[..., 0] + ent.x0c * s1
-        sy = sums[..., 1] + ent.y0c * s1
-        ge = ent.col
-        d_geo = torch.stack([
-            sx[0], sy[0], sx[1], sy[1], sx[2], sy[2], s1[2], s1[4],
-            -(ge["A00"] * s1[0] + ge["A10"] * s1[1] + ge["A20"] * s1[2]) - 4.0 * sx[3],
-            -(ge["A01"] * s1[0] + ge["A11"] * s1[1] + ge["A21"] * s1[2]) - 4.0 * sy[3],
-            s1[6], s1[5],
-        ])
-        # index_add_ along dim 1 of a (K, M) table is several times faster than along dim 0.
-        ids = ent.ids.view(-1)
-        grad_geo_t.index_add_(1, ids, d_geo.view(N_GEO, -1))
-        d_vals = torch.bmm(w, gfn).view(-1, vals.shape[1])
-        grad_vals_t.index_add_(1, ids, d_vals.T)
-    return grad_geo_t.T, grad_vals_t.T
+        e = ent.ids.numel()
+        # Per-entry sums over the tile's pixels of (.), (.) dx, (.) dy: (7, 3, e), rows contiguous.
+        sums = torch.matmul(pix.basis.T, stack.view(7, e, p).transpose(1, 2))
+        s1 = sums[:, 2]
+        x0c, y0c = ent.x0c.reshape(-1), ent.y0c.reshape(-1)
+        sx = torch.addcmul(sums[:4, 0], x0c, s1[:4])  # sums of (.) * (x - c_x), planes 0..3
+        sy = torch.addcmul(sums[:4, 1], y0c, s1[:4])
+        cols = ent.cols.view(N_GEO, e)
+        d = ws.get("d_entries", (n_cols, e))  # d loss / d geo columns, then d vals
+        d[0:6:2] = sx[:3]
+        d[1:6:2] = sy[:3]
+        d[6] = s1[2]
+        d[7] = s1[4]
+        # the centre moves x' = x - c_x in every q plane and in rho_2d = 2 (x'^2 + y'^2)
+        torch.mul(cols[0], s1[0], out=d[8]).addcmul_(cols[2], s1[1]).addcmul_(cols[4], s1[2])
+        d[8].add_(sx[3], alpha=4.0).neg_()
+        torch.mul(cols[1], s1[0], out=d[9]).addcmul_(cols[3], s1[1]).addcmul_(cols[5], s1[2])
+        d[9].add_(sy[3], alpha=4.0).neg_()
+        d[10] = s1[6]
+        d[11] = s1[5]
+        d[N_GEO:] = torch.bmm(w, gfn).view(e, -1).T  # d vals: sum_p w gF
+        grad.index_add_(0, ent.ids.view(-1), d.T)
+
+    pool.map(run_chunk, schedule.chunks)
+    parts = pool.all_locals("grads")
+    total = parts[0] if parts else accumulator()
+    for extra in parts[1:]:
+        total += extra
+    if any_median:
+        _median_backward(geo, bins, schedule, res.median_pos, grads["median"], total)
+    return total[:, :N_GEO], total[:, N_GEO:]
+
+
+def _median_backward(geo: Tensor, bins: TileBins, schedule: Schedule, median_pos: Tensor,
+                     g_median: Tensor, grad: Tensor) -> None:
+    """Adds the median depth's gradient to ``grad`` (M+1, N_GEO + C), in place.
+
+    The median depth of a pixel is the intersection depth of one pair (its ``median_pos`` in the
+    tile list), so its gradient reaches that pair only: evaluated here per pixel, instead of as a
+    one-hot over every block. z = det / q_z where the 3D term wins (use3), else the centre depth.
+    """
+    t = bins.tile
+    p = t * t
+    flat = torch.nonzero((median_pos >= 0) & (g_median != 0).reshape(median_pos.shape))
+    if flat.numel() == 0:
+        return
+    k, pix = flat.unbind(1)
+    tiles = schedule.tiles[k]
+    entry = bins.offsets[tiles] + median_pos[k, pix]
+    ids = bins.surfel_ids[entry]
+    c = geo[ids]  # (n, N_GEO)
+    dtype = geo.dtype
+    x = ((tiles % bins.tiles_x) * t + pix % t).to(dtype) - c[:, 8]
+    y = (torch.div(tiles, bins.tiles_x, rounding_mode="floor") * t
+         + torch.div(pix, t, rounding_mode="floor")).to(dtype) - c[:, 9]
+    qx = c[:, 0] * x + c[:, 1] * y
+    qy = c[:, 2] * x + c[:, 3] * y
+    rq = torch.reciprocal(c[:, 6] + c[:, 4] * x + c[:, 5] * y).clamp_(-_RQ_CLAMP, _RQ_CLAMP)
+    rho3 = ((qx * rq) ** 2 + (qy * rq) ** 2).clamp_max(PARALLEL_RATIO)
+    use3 = (rho3 <= 2.0 * (x * x + y * y)).to(dtype)
+    dz = g_median[k, pix]
+    dz3 = dz * use3
+    z3 = c[:, 7] * rq
+    gqz = -dz3 * z3 * rq
+    d = torch.zeros(ids.shape[0], grad.shape[1], dtype=dtype, device=geo.device)
+    d[:, 4] = gqz * x
+    d[:, 5] = gqz * y
+    d[:, 6] = gqz
+    d[:, 7] = dz3 * rq
+    d[:, 8] = -c[:, 4] * gqz
+    d[:, 9] = -c[:, 5] * gqz
+    d[:, 10] = dz - dz3
+    grad.index_add_(0, ids, d)

@@ -1,0 +1,150 @@
+"""Benchmark scenes: J instances of one canonical object of N surfels, seen by one camera.
+
+The canonical object is a sphere of radius 1 covered by N surfels tangent to it (a Fibonacci
+lattice), each with scale ~ the mean nearest-neighbour spacing, as the surfels of a reconstructed
+object are. Instances sit on a grid over the image (no overlap), each at its own random rotation,
+at the depth that makes the sphere ``diameter_px`` pixels wide (default: as large as the grid cell
+allows, at most 70 px). Everything is in the camera frame, ready for ``rasterize(...)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+from torch import Tensor
+
+
+@dataclass
+class BenchScene:
+    means: Tensor
+    quats: Tensor
+    scales: Tensor
+    opacities: Tensor
+    features: Tensor
+    K: Tensor
+    width: int
+    height: int
+    n_instances: int
+    n_surfels: int
+    diameter_px: float
+    background: Optional[Tensor] = None
+    near: float = 0.01
+    far: float = 1e10
+
+    def args(self) -> tuple:
+        return (self.means, self.quats, self.scales, self.opacities, self.features, self.K,
+                self.width, self.height)
+
+    def kwargs(self) -> dict:
+        return {"background": self.background, "near": self.near, "far": self.far}
+
+    def label(self) -> str:
+        return f"{self.n_instances}x{self.n_surfels} @ {self.width}x{self.height}"
+
+    def to(self, device: str) -> "BenchScene":
+        fields = {k: (v.to(device) if isinstance(v, Tensor) else v) for k, v in self.__dict__.items()}
+        return BenchScene(**fields)
+
+
+def grid_shape(n: int, width: int, height: int) -> tuple[int, int]:
+    """(columns, rows) with columns * rows >= n that maximises the smaller cell side."""
+    best = (n, 1)
+    best_side = 0.0
+    for cols in range(1, n + 1):
+        rows = -(-n // cols)
+        side = min(width / cols, height / rows)
+        if side > best_side:
+            best, best_side = (cols, rows), side
+    return best
+
+
+def fibonacci_sphere(n: int) -> Tensor:
+    """(n,3) nearly uniform unit vectors."""
+    i = torch.arange(n, dtype=torch.float64) + 0.5
+    phi = torch.acos(1.0 - 2.0 * i / n)
+    theta = math.pi * (1.0 + 5.0 ** 0.5) * i
+    return torch.stack([torch.cos(theta) * torch.sin(phi), torch.sin(theta) * torch.sin(phi), torch.cos(phi)], -1)
+
+
+def random_rotations(n: int, g: torch.Generator) -> Tensor:
+    """(n,3,3) uniformly random rotations (QR of Gaussian matrices, sign-fixed)."""
+    q, r = torch.linalg.qr(torch.randn(n, 3, 3, generator=g, dtype=torch.float64))
+    q = q * torch.sign(torch.diagonal(r, dim1=-2, dim2=-1))[:, None, :]
+    det = torch.linalg.det(q)
+    q[:, :, 2] *= det[:, None]
+    return q
+
+
+def matrix_to_quaternion(rot: Tensor) -> Tensor:
+    """(n,3,3) → (n,4) wxyz, vectorised (largest-component branch per row)."""
+    m = rot
+    diag = torch.stack([
+        1 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2],
+        1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
+        1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
+        1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2],
+    ], -1)
+    pick = diag.argmax(-1)
+    s = torch.sqrt(diag.gather(1, pick[:, None]).clamp_min(1e-12))[:, 0] * 2  # 4 * |component|
+    w = torch.stack([0.25 * s, (m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s, (m[:, 1, 0] - m[:, 0, 1]) / s], -1)
+    x = torch.stack([(m[:, 2, 1] - m[:, 1, 2]) / s, 0.25 * s, (m[:, 0, 1] + m[:, 1, 0]) / s, (m[:, 0, 2] + m[:, 2, 0]) / s], -1)
+    y = torch.stack([(m[:, 0, 2] - m[:, 2, 0]) / s, (m[:, 0, 1] + m[:, 1, 0]) / s, 0.25 * s, (m[:, 1, 2] + m[:, 2, 1]) / s], -1)
+    z = torch.stack([(m[:, 1, 0] - m[:, 0, 1]) / s, (m[:, 0, 2] + m[:, 2, 0]) / s, (m[:, 1, 2] + m[:, 2, 1]) / s, 0.25 * s], -1)
+    options = torch.stack([w, x, y, z], 1)
+    return options[torch.arange(m.shape[0]), pick]
+
+
+def canonical_sphere(n: int, g: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
+    """Surfels tangent to the unit sphere: positions (n,3), frames (n,3,3) [t_u, t_v, normal]
+    as columns, scales (n,2) ~ the mean nearest-neighbour spacing (with mild anisotropy)."""
+    points = fibonacci_sphere(n)
+    dist = torch.cdist(points, points)
+    dist.fill_diagonal_(float("inf"))
+    spacing = float(dist.min(1).values.mean())
+    helper = torch.randn(n, 3, generator=g, dtype=torch.float64)
+    t_u = torch.linalg.cross(points, helper, dim=-1)
+    t_u = t_u / t_u.norm(dim=-1, keepdim=True)
+    t_v = torch.linalg.cross(points, t_u, dim=-1)
+    frames = torch.stack([t_u, t_v, points], -1)
+    scales = spacing * (0.8 + 0.4 * torch.rand(n, 2, generator=g, dtype=torch.float64))
+    return points, frames, scales
+
+
+def instance_scene(n_instances: int, n_surfels: int, width: int, height: int, seed: int = 0,
+                   diameter_px: Optional[float] = None, channels: int = 4,
+                   dtype: torch.dtype = torch.float32) -> BenchScene:
+    """J = n_instances copies of an N = n_surfels sphere, spread over a width x height image."""
+    g = torch.Generator().manual_seed(seed)
+    focal = 0.9 * width
+    K = torch.tensor([[focal, 0.0, (width - 1) / 2], [0.0, focal, (height - 1) / 2], [0.0, 0.0, 1.0]],
+                     dtype=torch.float64)
+    cols, rows = grid_shape(n_instances, width, height)
+    cell_w, cell_h = width / cols, height / rows
+    if diameter_px is None:
+        diameter_px = min(70.0, 0.9 * min(cell_w, cell_h))
+    points, frames, scales = canonical_sphere(n_surfels, g)
+    cells = torch.randperm(cols * rows, generator=g)[:n_instances]
+    u = (cells % cols).to(torch.float64) * cell_w + cell_w / 2 + (torch.rand(n_instances, generator=g) - 0.5) * 0.05 * cell_w
+    v = (cells // cols).to(torch.float64) * cell_h + cell_h / 2 + (torch.rand(n_instances, generator=g) - 0.5) * 0.05 * cell_h
+    depth = (2.0 * focal / diameter_px) * (1.0 + 0.05 * (torch.rand(n_instances, generator=g, dtype=torch.float64) - 0.5))
+    centres = torch.stack([(u - K[0, 2]) / focal * depth, (v - K[1, 2]) / focal * depth, depth], -1)
+    rot = random_rotations(n_instances, g)
+    means = (torch.einsum("jab,nb->jna", rot, points) + centres[:, None, :]).reshape(-1, 3)
+    world_frames = torch.einsum("jab,nbc->jnac", rot, frames).reshape(-1, 3, 3)
+    m = n_instances * n_surfels
+    return BenchScene(
+        means=means.to(dtype),
+        quats=matrix_to_quaternion(world_frames).to(dtype),
+        scales=scales.repeat(n_instances, 1).to(dtype),
+        opacities=(0.6 + 0.4 * torch.rand(n_surfels, generator=g, dtype=torch.float64)).repeat(n_instances).to(dtype),
+        features=torch.rand(n_surfels, channels, generator=g, dtype=torch.float64).repeat(n_instances, 1).to(dtype),
+        K=K.to(dtype), width=width, height=height, n_instances=n_instances, n_surfels=n_surfels,
+        diameter_px=float(diameter_px),
+        background=torch.full((channels,), 0.5, dtype=dtype),
+    ) if m else None  # type: ignore[return-value]
+
+
+__all__ = ["BenchScene", "instance_scene", "grid_shape", "canonical_sphere", "matrix_to_quaternion"]

@@ -1,0 +1,161 @@
+"""Chunk-level parallelism for the torch backend on CPU.
+
+Why not torch's own intra-op threads: the backend issues many small tensor ops (blocks sized to
+stay in cache), and every parallel op ends in an OpenMP barrier. On a shared 2-core machine, a
+barrier waits whenever another process holds a core; measured here under load, 2 intra-op threads
+ran a loop of small in-place ops 50x slower than 1 thread. Independent chunks of tiles run instead
+in a few Python threads (torch releases the GIL inside ops), each with 1 intra-op thread: no
+barriers, and the same speed-up when the machine is idle.
+
+On CUDA everything runs in the calling thread (the device parallelises).
+"""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any, Callable, Iterable, Optional, TypeVar
+
+import torch
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+class ChunkWorkers:
+    """``with ChunkWorkers(device) as pool: pool.map(fn, items)``; ``pool.local(key, make)`` gives
+    each worker thread its own object (workspace, gradient accumulators).
+
+    workers: torch.get_num_threads() on CPU (set ``torch.set_num_threads`` to choose), 1 on CUDA.
+    While inside, torch's intra-op thread count is 1 (restored on exit).
+    """
+
+    def __init__(self, device: torch.device, workers: Optional[int] = None) -> None:
+        self.workers = 1 if device.type != "cpu" else max(1, workers or torch.get_num_threads())
+        self._saved: Optional[int] = None
+        self._locals: dict[tuple[int, str], Any] = {}
+        self._lock = threading.Lock()
+        self._pool: Optional[ThreadPoolExecutor] = None
+
+    def __enter__(self) -> "ChunkWorkers":
+        if self.workers > 1:
+            self._saved = torch.get_num_threads()
+            torch.set_num_threads(1)
+            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="moomins-raster")
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+        if self._saved is not None:
+            torch.set_num_threads(self._saved)
+            self._saved = None
+
+    def map(self, fn: Callable[[T], R], items: Iterable[T]) -> list[R]:
+        """fn over items, results in order (dynamic scheduling across the workers)."""
+        items = list(items)
+        if self._pool is None or len(items) < 2:
+            return [fn(item) for item in items]
+        grad_mode = torch.is_grad_enabled()  # thread-local in torch: carry the caller's over
+
+        def run(item: T) -> R:
+            with torch.set_grad_enabled(grad_mode):
+                return fn(item)
+
+        return list(self._pool.map(run, items))
+
+    def local(self, key: str, make: Callable[[], T]) -> T:
+        """This thread's object under ``key`` (made on first use)."""
+        ident = (threading.get_ident(), key)
+        value = self._locals.get(ident)
+        if value is None:
+            with self._lock:
+                value = self._locals.setdefault(ident, make())
+        return value
+
+    def all_locals(self, key: str) -> list[Any]:
+        """Every worker's object under ``key`` (to combine after a map)."""
+        return [value for (_, k), value in self._locals.items() if k == key]
+
+
+class IntraOpGate:
+    """Runs the autograd backward of the ops between ``inputs(...)`` and ``outputs(...)`` (the
+    shared projection) with one intra-op thread, for the reason in the module docstring.
+
+    ``outputs`` wraps tensors in an identity whose backward sets 1 thread; ``inputs`` wraps tensors
+    in an identity whose backward restores the count once every wrapped input has passed;
+    ``watch(leaf)`` restores when that leaf's gradient is computed (``means2d``: it is a leaf of
+    the projection, so a backward that only asks for it never reaches the inputs). Only the
+    thread count is touched, never values; an interrupted backward leaves at worst 1 thread until
+    the next gate restores it.
+    """
+
+    def __init__(self, device: torch.device) -> None:
+        self.active = device.type == "cpu" and torch.get_num_threads() > 1
+        self._saved: Optional[int] = None
+        self._pending = 0
+        self._lock = threading.Lock()
+
+    def inputs(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        if not self.active:
+            return tensors
+        out = []
+        for t in tensors:
+            if t.requires_grad:
+                self._pending += 1
+                t = _Restore.apply(t, self)
+            out.append(t)
+        return tuple(out)
+
+    def outputs(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        if not self.active:
+            return tensors
+        return tuple(_Single.apply(t, self) if t.requires_grad else t for t in tensors)
+
+    def watch(self, leaf: torch.Tensor) -> None:
+        if self.active and leaf.requires_grad:
+            leaf.register_hook(lambda grad: self._restore(force=True))
+
+    def _single(self) -> None:
+        with self._lock:
+            if self._saved is None:
+                self._saved = torch.get_num_threads()
+                self._remaining = self._pending
+                torch.set_num_threads(1)
+
+    def _restore(self, force: bool = False) -> None:
+        with self._lock:
+            if self._saved is None:
+                return
+            self._remaining -= 0 if force else 1
+            if force or self._remaining <= 0:
+                torch.set_num_threads(self._saved)
+                self._saved = None
+
+
+class _Single(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, gate: IntraOpGate) -> torch.Tensor:
+        ctx.gate = gate
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Optional[torch.Tensor], None]:
+        ctx.gate._single()
+        return grad, None
+
+
+class _Restore(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx: Any, x: torch.Tensor, gate: IntraOpGate) -> torch.Tensor:
+        ctx.gate = gate
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Optional[torch.Tensor], None]:
+        ctx.gate._restore()
+        return grad, None
+
+
+__all__ = ["ChunkWorkers", "IntraOpGate"]

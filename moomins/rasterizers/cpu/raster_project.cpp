@@ -48,83 +48,146 @@ MR_INLINE void mat_t_vec(const double* K, const double v[3], double out[3]) {
   for (int c = 0; c < 3; ++c) out[c] = K[c] * v[0] + K[3 + c] * v[1] + K[6 + c] * v[2];
 }
 
-// projection.footprint_boxes: the box of the image of u^2 + v^2 <= rho_cut under the homography
-// (via its dual conic Q = M diag(r^2, r^2, -1) M^T) joined with the low-pass disc, one pixel of
-// margin, the whole image when the ellipse reaches behind the camera, clipped to the image.
-void footprint_box(const double rt[9], const double center[2], double rho_cut, int W, int H, int32_t box[4]) {
-  const double r2 = std::max(rho_cut, 0.0);
-  if (!(r2 > 0.0)) {
-    box[0] = box[1] = box[2] = box[3] = 0;
-    return;
-  }
-  auto Q = [&](int a, int b) { return r2 * (rt[3 * a] * rt[3 * b] + rt[3 * a + 1] * rt[3 * b + 1]) - rt[3 * a + 2] * rt[3 * b + 2]; };
-  const double q00 = Q(0, 0), q11 = Q(1, 1), q02 = Q(0, 2), q12 = Q(1, 2), q22 = Q(2, 2);
-  const bool bounded = q22 < -1e-12 * (std::fabs(q00) + std::fabs(q11) + 1.0);
-  const double big = (double)std::max(W, H) * 4.0 + 16.0;
-  double lo[2], hi[2];
-  if (bounded) {
-    const double c[2] = {q02 / q22, q12 / q22};
-    const double h[2] = {std::sqrt(std::max(q02 * q02 - q00 * q22, 0.0)) / std::fabs(q22),
-                         std::sqrt(std::max(q12 * q12 - q11 * q22, 0.0)) / std::fabs(q22)};
-    const double disc = std::sqrt(r2 / 2.0);
-    for (int k = 0; k < 2; ++k) {
-      lo[k] = std::min(c[k] - h[k], center[k] - disc);
-      hi[k] = std::max(c[k] + h[k], center[k] + disc);
-    }
-  } else {
-    lo[0] = lo[1] = -big;
-    hi[0] = hi[1] = big;
-  }
-  const int limit[2] = {W, H};
-  for (int k = 0; k < 2; ++k) {
-    double a = std::floor(std::min(std::max(lo[k], -big), big)) - 1.0;
-    double b = std::floor(std::min(std::max(hi[k], -big), big)) + 2.0;
-    if (std::isnan(a)) a = 0.0;
-    if (std::isnan(b)) b = 0.0;
-    box[k] = (int32_t)std::min(std::max(a, 0.0), (double)limit[k]);
-    box[k + 2] = (int32_t)std::min(std::max(b, 0.0), (double)limit[k]);
-  }
-}
-
-MR_INLINE void cross_d(const double* a, const double* b, double* out) {
-  out[0] = a[1] * b[2] - a[2] * b[1];
-  out[1] = a[2] * b[0] - a[0] * b[2];
-  out[2] = a[0] * b[1] - a[1] * b[0];
-}
-
-// The centre-relative planes of raster_common.h, in double: the rasterizer then evaluates
-// q = dx A + dy B + C in float32 without the cancellation of the image-coordinate form.
-void centre_planes(Plan& plan, int64_t i, const double rt[9], const double center[2]) {
-  // The reference point is the float32 centre, the value the kernels subtract from x and y.
-  const double cx = (double)(float)center[0], cy = (double)(float)center[1];
-  const double* tu = rt;
-  const double* tv = rt + 3;
-  const double* tw = rt + 6;
-  double hu[3], hv[3], abc[9];
-  for (int c = 0; c < 3; ++c) {
-    hu[c] = cx * tw[c] - tu[c];
-    hv[c] = cy * tw[c] - tv[c];
-  }
-  cross_d(tw, hv, abc);
-  cross_d(hu, tw, abc + 3);
-  cross_d(hu, hv, abc + 6);
-  auto max_abs3 = [](const double* v) { return std::max(std::fabs(v[0]), std::max(std::fabs(v[1]), std::fabs(v[2]))); };
-  const double size = max_abs3(abc) * plan.f.width + max_abs3(abc + 3) * plan.f.height + max_abs3(abc + 6);
-  const double k = (size > 0.0 && std::isfinite(size)) ? 1.0 / size : 1.0;
-  for (int c = 0; c < 9; ++c) plan.planes[9 * i + c] = (float)(k * abc[c]);
-  plan.kscale[i] = (float)k;
-  for (int c = 0; c < 3; ++c) {
-    plan.huv[6 * i + c] = (float)hu[c];
-    plan.huv[6 * i + 3 + c] = (float)hv[c];
-  }
-}
-
 }  // namespace
+
+// ln(x) for x >= 1e-30, to ~1e-12 relative, in a form compilers vectorise (libm's log is a call
+// that blocks vectorisation without fast-math): x = m 2^e, ln m = 2 atanh((m - 1) / (m + 1)).
+static MR_INLINE double log_positive(double x) {
+  int64_t bits;
+  std::memcpy(&bits, &x, sizeof(bits));
+  const int64_t mbits = (bits & 0xfffffffffffffLL) | 0x3ff0000000000000LL;  // m in [1, 2)
+  double m;
+  std::memcpy(&m, &mbits, sizeof(m));
+  double e = (double)(((bits >> 52) & 0x7ff) - 1023);
+  const bool high = m > 1.4142135623730951;  // to [sqrt(1/2), sqrt(2)): |s| <= 0.172
+  m = high ? 0.5 * m : m;
+  e = high ? e + 1.0 : e;
+  const double s = (m - 1.0) / (m + 1.0), s2 = s * s;
+  const double p = s2 * (1.0 / 3 + s2 * (1.0 / 5 + s2 * (1.0 / 7 + s2 * (1.0 / 9 + s2 * (1.0 / 11 + s2 * (1.0 / 13))))));
+  return e * 0.69314718055994530942 + 2.0 * s * (1.0 + p);
+}
+
+static MR_INLINE double max3(double a, double b, double c) { return std::max(a, std::max(b, c)); }
+
+// The per-surfel values project_all computes, structure of arrays over a chunk of surfels.
+constexpr int kChunk = 64;
+struct ProjChunk {
+  double in[10][kChunk];  // quats (4), means (3), scales (2), opacity, gathered from the AoS inputs
+  float rt[9][kChunk], planes[9][kChunk], huv[6][kChunk], normals[3][kChunk];
+  float center[2][kChunk], ndc[2][kChunk], facing[kChunk], rho[kChunk], k[kChunk];
+  double box[4][kChunk], visible[kChunk];  // doubles: a double-mask select into int32 does not vectorise
+};
+
+// One chunk, branch-free and with scalar locals only, so that the loop vectorises across surfels.
+static void project_chunk(const Plan& plan, const float* MR_RESTRICT opacities, int64_t i0, int n, ProjChunk& out) {
+  for (int t = 0; t < n; ++t) {
+    const int64_t i = i0 + t;
+    for (int c = 0; c < 4; ++c) out.in[c][t] = plan.quats[4 * i + c];
+    for (int c = 0; c < 3; ++c) out.in[4 + c][t] = plan.means[3 * i + c];
+    for (int c = 0; c < 2; ++c) out.in[7 + c][t] = plan.scales[2 * i + c];
+    out.in[9][t] = opacities[i];
+  }
+  const double k00 = plan.K[0], k01 = plan.K[1], k02 = plan.K[2], k10 = plan.K[3], k11 = plan.K[4];
+  const double k12 = plan.K[5], k20 = plan.K[6], k21 = plan.K[7], k22 = plan.K[8];
+  const double W = plan.f.width, H = plan.f.height;
+  const double near_plane = plan.f.near_plane_d, far_plane = plan.f.far_plane_d;
+  const double big = std::max(W, H) * 4.0 + 16.0;
+#pragma omp simd
+  for (int t = 0; t < n; ++t) {
+    // Unit quaternion (clamped norm, as the torch code) and the rotation's columns t_u, t_v, n.
+    double qw = out.in[0][t], qx = out.in[1][t], qy = out.in[2][t], qz = out.in[3][t];
+    const double inv_norm = 1.0 / std::max(std::sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12);
+    qw *= inv_norm, qx *= inv_norm, qy *= inv_norm, qz *= inv_norm;
+    const double r00 = 1 - 2 * (qy * qy + qz * qz), r01 = 2 * (qx * qy - qw * qz), r02 = 2 * (qx * qz + qw * qy);
+    const double r10 = 2 * (qx * qy + qw * qz), r11 = 1 - 2 * (qx * qx + qz * qz), r12 = 2 * (qy * qz - qw * qx);
+    const double r20 = 2 * (qx * qz - qw * qy), r21 = 2 * (qy * qz + qw * qx), r22 = 1 - 2 * (qx * qx + qy * qy);
+    const double px = out.in[4][t], py = out.in[5][t], pz = out.in[6][t];
+    const double su = out.in[7][t], sv = out.in[8][t];
+    // Columns of K [s_u t_u, s_v t_v, p]; rows T_u = (u0, v0, p0), T_v = (u1, v1, p1), T_w = (u2, v2, p2).
+    const double u0 = su * (k00 * r00 + k01 * r10 + k02 * r20), u1 = su * (k10 * r00 + k11 * r10 + k12 * r20);
+    const double u2 = su * (k20 * r00 + k21 * r10 + k22 * r20);
+    const double v0 = sv * (k00 * r01 + k01 * r11 + k02 * r21), v1 = sv * (k10 * r01 + k11 * r11 + k12 * r21);
+    const double v2 = sv * (k20 * r01 + k21 * r11 + k22 * r21);
+    const double p0 = k00 * px + k01 * py + k02 * pz, p1 = k10 * px + k11 * py + k12 * pz;
+    const double p2 = k20 * px + k21 * py + k22 * pz;
+    const double inv_z = 1.0 / std::max(pz, 1e-12);
+    const double cx = p0 * inv_z, cy = p1 * inv_z;
+    // means2d: the centre in NDC, from K p / (K p)_z like projection._project_points.
+    const double inv_hz = 1.0 / std::max(p2, 1e-12);
+    out.ndc[0][t] = (float)((2.0 * (p0 * inv_hz) + 1.0) / W - 1.0);
+    out.ndc[1][t] = (float)((2.0 * (p1 * inv_hz) + 1.0) / H - 1.0);
+    const double flip = (r02 * px + r12 * py + r22 * pz) > 0 ? -1.0 : 1.0;
+    const double o = out.in[9][t];
+    const double rho_cut = 2.0 * log_positive(std::max(255.0 * o, 1e-30));
+    // projection.footprint_boxes: the box of the image of u^2 + v^2 <= rho_cut under the
+    // homography (dual conic Q = M diag(r^2, r^2, -1) M^T) joined with the low-pass disc, one
+    // pixel of margin, the whole image when the ellipse reaches behind the camera, clipped.
+    const double r2 = std::max(rho_cut, 0.0);
+    const double q00 = r2 * (u0 * u0 + v0 * v0) - p0 * p0, q11 = r2 * (u1 * u1 + v1 * v1) - p1 * p1;
+    const double q02 = r2 * (u0 * u2 + v0 * v2) - p0 * p2, q12 = r2 * (u1 * u2 + v1 * v2) - p1 * p2;
+    const double q22 = r2 * (u2 * u2 + v2 * v2) - p2 * p2;
+    const bool bounded = q22 < -1e-12 * (std::fabs(q00) + std::fabs(q11) + 1.0);
+    const double q22s = bounded ? q22 : -1.0;
+    const double iq = 1.0 / q22s;
+    const double hx = std::sqrt(std::max(q02 * q02 - q00 * q22s, 0.0)) * -iq;
+    const double hy = std::sqrt(std::max(q12 * q12 - q11 * q22s, 0.0)) * -iq;
+    const double disc = std::sqrt(0.5 * r2);
+    const double ex = q02 * iq, ey = q12 * iq;
+    const double lo_x = bounded ? std::min(ex - hx, cx - disc) : -big;
+    const double lo_y = bounded ? std::min(ey - hy, cy - disc) : -big;
+    const double hi_x = bounded ? std::max(ex + hx, cx + disc) : big;
+    const double hi_y = bounded ? std::max(ey + hy, cy + disc) : big;
+    // floor(clamp) + margin, NaN (degenerate transforms) -> 0 as torch.nan_to_num, clip to image.
+    double x0 = std::floor(std::min(std::max(lo_x, -big), big)) - 1.0;
+    double y0 = std::floor(std::min(std::max(lo_y, -big), big)) - 1.0;
+    double x1 = std::floor(std::min(std::max(hi_x, -big), big)) + 2.0;
+    double y1 = std::floor(std::min(std::max(hi_y, -big), big)) + 2.0;
+    x0 = std::min(std::max(x0 == x0 ? x0 : 0.0, 0.0), W);
+    y0 = std::min(std::max(y0 == y0 ? y0 : 0.0, 0.0), H);
+    x1 = std::min(std::max(x1 == x1 ? x1 : 0.0, 0.0), W);
+    y1 = std::min(std::max(y1 == y1 ? y1 : 0.0, 0.0), H);
+    // A product of 0/1 doubles, not a chain of bools (GCC's vectoriser fails on bool selects).
+    const double visible = (pz > near_plane ? 1.0 : 0.0) * (pz < far_plane ? 1.0 : 0.0) *
+                           (o > (double)ALPHA_MIN ? 1.0 : 0.0) * (r2 > 0.0 ? 1.0 : 0.0) * (x0 < x1 ? 1.0 : 0.0) *
+                           (y0 < y1 ? 1.0 : 0.0);
+    out.box[0][t] = visible * x0;
+    out.box[1][t] = visible * y0;
+    out.box[2][t] = visible * x1;
+    out.box[3][t] = visible * y1;
+    out.visible[t] = visible;
+    // The centre-relative planes of raster_common.h, in double: the kernels then evaluate
+    // q = dx A + dy B + C in float32 without the cancellation of the image-coordinate form. The
+    // reference point is the float32 centre, the value the kernels subtract from x and y.
+    const float fcx = (float)cx, fcy = (float)cy;
+    const double hu0 = (double)fcx * u2 - u0, hu1 = (double)fcx * v2 - v0, hu2 = (double)fcx * p2 - p0;
+    const double hv0 = (double)fcy * u2 - u1, hv1 = (double)fcy * v2 - v1, hv2 = (double)fcy * p2 - p1;
+    // A = T_w x H_v, B = H_u x T_w, C = H_u x H_v (T_w = (u2, v2, p2)).
+    const double A0 = v2 * hv2 - p2 * hv1, A1 = p2 * hv0 - u2 * hv2, A2 = u2 * hv1 - v2 * hv0;
+    const double B0 = hu1 * p2 - hu2 * v2, B1 = hu2 * u2 - hu0 * p2, B2 = hu0 * v2 - hu1 * u2;
+    const double C0 = hu1 * hv2 - hu2 * hv1, C1 = hu2 * hv0 - hu0 * hv2, C2 = hu0 * hv1 - hu1 * hv0;
+    const double size = max3(std::fabs(A0), std::fabs(A1), std::fabs(A2)) * W +
+                        max3(std::fabs(B0), std::fabs(B1), std::fabs(B2)) * H +
+                        max3(std::fabs(C0), std::fabs(C1), std::fabs(C2));
+    const double k = (size > 0.0) & (size < 1e300) ? 1.0 / size : 1.0;
+    out.planes[0][t] = (float)(k * A0), out.planes[1][t] = (float)(k * A1), out.planes[2][t] = (float)(k * A2);
+    out.planes[3][t] = (float)(k * B0), out.planes[4][t] = (float)(k * B1), out.planes[5][t] = (float)(k * B2);
+    out.planes[6][t] = (float)(k * C0), out.planes[7][t] = (float)(k * C1), out.planes[8][t] = (float)(k * C2);
+    out.k[t] = (float)k;
+    out.huv[0][t] = (float)hu0, out.huv[1][t] = (float)hu1, out.huv[2][t] = (float)hu2;
+    out.huv[3][t] = (float)hv0, out.huv[4][t] = (float)hv1, out.huv[5][t] = (float)hv2;
+    out.rt[0][t] = (float)u0, out.rt[1][t] = (float)v0, out.rt[2][t] = (float)p0;
+    out.rt[3][t] = (float)u1, out.rt[4][t] = (float)v1, out.rt[5][t] = (float)p1;
+    out.rt[6][t] = (float)u2, out.rt[7][t] = (float)v2, out.rt[8][t] = (float)p2;
+    out.center[0][t] = fcx, out.center[1][t] = fcy;
+    out.normals[0][t] = (float)(flip * r02), out.normals[1][t] = (float)(flip * r12);
+    out.normals[2][t] = (float)(flip * r22);
+    out.facing[t] = (float)flip;
+    out.rho[t] = (float)rho_cut;
+  }
+}
 
 void project_all(Plan& plan, const float* opacities) {
   const int64_t M = plan.M;
-  const int W = plan.f.width, H = plan.f.height;
-  const double near_plane = plan.f.near_plane_d, far_plane = plan.f.far_plane_d;
   plan.rt.resize(9 * M);
   plan.centers.resize(2 * M);
   plan.ndc.resize(2 * M);
@@ -136,49 +199,35 @@ void project_all(Plan& plan, const float* opacities) {
   plan.huv.resize(6 * M);
   plan.bboxes.resize(4 * M);
   plan.visible.resize(M);
-  const double* K = plan.K;
-// Dynamic chunks: on a shared machine a descheduled thread must not hold half the work.
-#pragma omp parallel for schedule(dynamic, 1024) num_threads(plan.nthreads)
-  for (int64_t i = 0; i < M; ++i) {
-    double q[4];
-    unit_quat(&plan.quats[4 * i], q);
-    const Rot R = rotation(q);
-    const double p[3] = {plan.means[3 * i], plan.means[3 * i + 1], plan.means[3 * i + 2]};
-    const double su = plan.scales[2 * i], sv = plan.scales[2 * i + 1];
-    const double tu[3] = {su * R.m[0][0], su * R.m[1][0], su * R.m[2][0]};
-    const double tv[3] = {sv * R.m[0][1], sv * R.m[1][1], sv * R.m[2][1]};
-    double cu[3], cv[3], cp[3];
-    mat_vec(K, tu, cu);
-    mat_vec(K, tv, cv);
-    mat_vec(K, p, cp);
-    double rt[9];
-    for (int r = 0; r < 3; ++r) {
-      rt[3 * r] = cu[r];
-      rt[3 * r + 1] = cv[r];
-      rt[3 * r + 2] = cp[r];
+  const int64_t chunks = (M + kChunk - 1) / kChunk;
+#pragma omp parallel num_threads(plan.nthreads)
+  {
+    ProjChunk out;
+#pragma omp for schedule(dynamic, 16)
+    for (int64_t c = 0; c < chunks; ++c) {
+      const int64_t i0 = c * kChunk;
+      const int n = (int)std::min<int64_t>(kChunk, M - i0);
+      project_chunk(plan, opacities, i0, n, out);
+      // Scatter the structure of arrays into the per-surfel (AoS) layout the other stages use.
+      for (int t = 0; t < n; ++t) {
+        const int64_t i = i0 + t;
+        for (int c9 = 0; c9 < 9; ++c9) {
+          plan.rt[9 * i + c9] = out.rt[c9][t];
+          plan.planes[9 * i + c9] = out.planes[c9][t];
+        }
+        for (int c6 = 0; c6 < 6; ++c6) plan.huv[6 * i + c6] = out.huv[c6][t];
+        for (int c3 = 0; c3 < 3; ++c3) plan.normals[3 * i + c3] = out.normals[c3][t];
+        for (int c4 = 0; c4 < 4; ++c4) plan.bboxes[4 * i + c4] = (int32_t)out.box[c4][t];
+        plan.centers[2 * i] = out.center[0][t];
+        plan.centers[2 * i + 1] = out.center[1][t];
+        plan.ndc[2 * i] = out.ndc[0][t];
+        plan.ndc[2 * i + 1] = out.ndc[1][t];
+        plan.facing[i] = out.facing[t];
+        plan.rho_cut[i] = out.rho[t];
+        plan.kscale[i] = out.k[t];
+        plan.visible[i] = out.visible[t] != 0.0 ? 1 : 0;
+      }
     }
-    const double z = p[2];
-    const double center[2] = {cp[0] / std::max(z, 1e-12), cp[1] / std::max(z, 1e-12)};
-    // means2d: the centre in NDC, from K p / (K p)_z like projection._project_points.
-    const double hz = std::max(cp[2], 1e-12);
-    plan.ndc[2 * i] = (float)((2.0 * (cp[0] / hz) + 1.0) / W - 1.0);
-    plan.ndc[2 * i + 1] = (float)((2.0 * (cp[1] / hz) + 1.0) / H - 1.0);
-    const double n[3] = {R.m[0][2], R.m[1][2], R.m[2][2]};
-    const double flip = (n[0] * p[0] + n[1] * p[1] + n[2] * p[2]) > 0 ? -1.0 : 1.0;
-    const double o = opacities[i];
-    const double rho_cut = 2.0 * std::log(std::max(255.0 * o, 1e-30));
-    int32_t* box = &plan.bboxes[4 * i];
-    footprint_box(rt, center, rho_cut, W, H, box);
-    const bool visible = z > near_plane && z < far_plane && o > (double)ALPHA_MIN && box[0] < box[2] && box[1] < box[3];
-    if (!visible) box[0] = box[1] = box[2] = box[3] = 0;
-    for (int c = 0; c < 9; ++c) plan.rt[9 * i + c] = (float)rt[c];
-    centre_planes(plan, i, rt, center);
-    plan.centers[2 * i] = (float)center[0];
-    plan.centers[2 * i + 1] = (float)center[1];
-    for (int c = 0; c < 3; ++c) plan.normals[3 * i + c] = (float)(flip * n[c]);
-    plan.facing[i] = (float)flip;
-    plan.rho_cut[i] = (float)rho_cut;
-    plan.visible[i] = visible ? 1 : 0;
   }
 }
 

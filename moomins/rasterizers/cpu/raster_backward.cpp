@@ -222,11 +222,6 @@ TileFn pick(int D) {
   }
 }
 
-MR_INLINE void cross_add(const double* a, const double* b, double* out) {
-  out[0] += a[1] * b[2] - a[2] * b[1];
-  out[1] += a[2] * b[0] - a[0] * b[2];
-  out[2] += a[0] * b[1] - a[1] * b[0];
-}
 
 }  // namespace
 
@@ -234,9 +229,8 @@ namespace mr {
 
 void composite_backward(Plan& plan, const OutputGrads& go, const InputGrads& gi) {
   const int D = plan.f.D;
-  const int64_t n = plan.n;
   const int tiles = plan.f.tiles_x * plan.f.tiles_y;
-  const int gstride = grad_stride(D), stride = packed_stride(D);
+  const int gstride = grad_stride(D);
   // Kept in the (recycled) plan; every entry's partial is written by its tile, so no clearing.
   std::vector<float>& partials = plan.partials;
   std::vector<float>& tile_bg = plan.tile_bg;
@@ -276,56 +270,34 @@ void composite_backward(Plan& plan, const OutputGrads& go, const InputGrads& gi)
     // Per surfel: sum its entries in tile order, map dL/d(A, B, C) back to the rows of the ray
     // transform (A = T_v x T_w, B = T_w x T_u, C = T_u x T_v; for L = g . (a x b),
     // dL/da = b x g and dL/db = g x a), then through the projection.
-    // In index order (visible surfels only): the per-surfel inputs and outputs are read and
-    // written sequentially, only the partials are gathered.
-#pragma omp for schedule(dynamic, 1024)
-    for (int64_t i = 0; i < plan.M; ++i) {
-      if (!plan.visible[i]) {  // the outputs are not cleared by the caller: write the zeros
-        for (int c = 0; c < 3; ++c) gi.means[3 * i + c] = 0.0f;
-        for (int c = 0; c < 4; ++c) gi.quats[4 * i + c] = 0.0f;
-        for (int c = 0; c < 2; ++c) gi.scales[2 * i + c] = gi.means2d[2 * i + c] = 0.0f;
-        gi.opacities[i] = 0.0f;
-        for (int d = 0; d < D; ++d) gi.features[(int64_t)D * i + d] = 0.0f;
-        continue;
+    // Per surfel, in index order and in chunks: sum its entries' partials in tile order (zeros
+    // for surfels that are not visible, whose gradients then come out zero), then the
+    // projection's backward, vectorised across the chunk.
+    SurfelGradChunk chunk;
+    const int64_t chunks = (plan.M + kGradChunk - 1) / kGradChunk;
+#pragma omp for schedule(dynamic, 16)
+    for (int64_t ci = 0; ci < chunks; ++ci) {
+      const int64_t i0 = ci * kGradChunk;
+      const int n_in = (int)std::min<int64_t>(kGradChunk, plan.M - i0);
+      for (int t = 0; t < n_in; ++t) {
+        const int64_t i = i0 + t;
+        std::fill(g.begin(), g.end(), 0.0f);
+        for (int64_t e = plan.entry_offsets[i]; e < plan.entry_offsets[i + 1]; ++e) {
+          const float* pe = a.partials + e * gstride;
+          for (int k = 0; k < gstride; ++k) g[k] += pe[k];
+        }
+        for (int k = 0; k < G_F; ++k) chunk.sums[k][t] = g[k];
+        gi.opacities[i] = g[G_O];
+        for (int d = 0; d < D; ++d) gi.features[(int64_t)D * i + d] = g[G_F + d];
       }
-      std::fill(g.begin(), g.end(), 0.0f);
-      for (int64_t e = plan.entry_offsets[i]; e < plan.entry_offsets[i + 1]; ++e) {
-        const float* pe = a.partials + e * gstride;
-        for (int k = 0; k < gstride; ++k) g[k] += pe[k];
+      project_backward_chunk(plan, i0, n_in, chunk);
+      for (int t = 0; t < n_in; ++t) {
+        const int64_t i = i0 + t;
+        for (int c = 0; c < 3; ++c) gi.means[3 * i + c] = chunk.out[c][t];
+        for (int c = 0; c < 4; ++c) gi.quats[4 * i + c] = chunk.out[3 + c][t];
+        for (int c = 0; c < 2; ++c) gi.scales[2 * i + c] = chunk.out[7 + c][t];
+        for (int c = 0; c < 2; ++c) gi.means2d[2 * i + c] = chunk.out[9 + c][t];
       }
-      // q = dx A + dy B + C with A = T_w x H_v, B = H_u x T_w, C = H_u x H_v,
-      // H_u = c_x T_w - T_u, H_v = c_y T_w - T_v (c a constant reference point): for
-      // L = g . (a x b), dL/da = b x g and dL/db = g x a. In double: the terms cancel.
-      const double k_scale = plan.kscale[i];
-      double GA[3], GB[3], GC[3], tw[3], hu[3], hv[3];
-      for (int c = 0; c < 3; ++c) {
-        GA[c] = k_scale * g[G_A + c];
-        GB[c] = k_scale * g[G_B + c];
-        GC[c] = k_scale * g[G_C + c];
-        tw[c] = plan.rt[9 * i + 6 + c];
-        hu[c] = plan.huv[6 * i + c];
-        hv[c] = plan.huv[6 * i + 3 + c];
-      }
-      double d_hu[3] = {0, 0, 0}, d_hv[3] = {0, 0, 0}, d_tw[3] = {0, 0, 0};
-      cross_add(tw, GB, d_hu);
-      cross_add(hv, GC, d_hu);
-      cross_add(GA, tw, d_hv);
-      cross_add(GC, hu, d_hv);
-      cross_add(hv, GA, d_tw);
-      cross_add(GB, hu, d_tw);
-      const double cx = plan.centers[2 * i], cy = plan.centers[2 * i + 1];  // = P_CX, P_CY
-      // Kept in double into the projection's backward, which cancels again (~x / (x - c_x)).
-      double g_rt[9];
-      for (int c = 0; c < 3; ++c) {
-        g_rt[c] = -d_hu[c];
-        g_rt[3 + c] = -d_hv[c];
-        g_rt[6 + c] = d_tw[c] + cx * d_hu[c] + cy * d_hv[c] + g[G_TW + c];
-      }
-      const double g_center[2] = {g[G_CX], g[G_CY]};
-      project_backward_one(plan, i, g_rt, g_center, &g[G_N], gi.means + 3 * i, gi.quats + 4 * i,
-                           gi.scales + 2 * i, gi.means2d + 2 * i);
-      gi.opacities[i] = g[G_O];
-      for (int d = 0; d < D; ++d) gi.features[(int64_t)D * i + d] = g[G_F + d];
     }
   }
   timer.lap("backward per surfel");

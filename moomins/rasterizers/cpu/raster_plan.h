@@ -85,11 +85,15 @@ void clear_pool();
 // raster_project.cpp
 void project_all(Plan& plan, const float* opacities);
 void sort_visible(Plan& plan);
-// Gradients of one surfel's projection: from dL/d(rt, centres, normal) to dL/d(means, quats,
-// scales) and the means2d signal (the opacity gradient passes straight through).
-void project_backward_one(const Plan& plan, int64_t i, const double* g_rt, const double* g_center,
-                          const float* g_normal, float* g_means, float* g_quats, float* g_scales,
-                          float* g_means2d);
+// The projection's backward for a chunk of surfels [i0, i0 + n): from the summed per-entry
+// partials (sums, the G_* layout of raster_common.h up to G_F) to dL/d(means (out 0-2), quats
+// (3-6), scales (7-8)) and the means2d signal (9-10).
+constexpr int kGradChunk = 64;
+struct SurfelGradChunk {
+  double sums[G_F][kGradChunk];
+  float out[11][kGradChunk];
+};
+void project_backward_chunk(const Plan& plan, int64_t i0, int n, SurfelGradChunk& chunk);
 
 // raster_prepare.cpp
 void pack_and_bin(Plan& plan, const float* opacities, const float* features);

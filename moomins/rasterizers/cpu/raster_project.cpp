@@ -12,47 +12,9 @@ namespace mr {
 
 namespace {
 
-struct Rot {
-  double m[3][3];  // m[row][col]; columns t_u, t_v, n
-};
-
-MR_INLINE Rot rotation(const double q[4]) {
-  const double w = q[0], x = q[1], y = q[2], z = q[3];
-  Rot r;
-  r.m[0][0] = 1 - 2 * (y * y + z * z);
-  r.m[0][1] = 2 * (x * y - w * z);
-  r.m[0][2] = 2 * (x * z + w * y);
-  r.m[1][0] = 2 * (x * y + w * z);
-  r.m[1][1] = 1 - 2 * (x * x + z * z);
-  r.m[1][2] = 2 * (y * z - w * x);
-  r.m[2][0] = 2 * (x * z - w * y);
-  r.m[2][1] = 2 * (y * z + w * x);
-  r.m[2][2] = 1 - 2 * (x * x + y * y);
-  return r;
-}
-
-// Unit quaternion and the norm it was divided by (clamped like the torch code).
-MR_INLINE double unit_quat(const float* qi, double q[4]) {
-  double norm = 0.0;
-  for (int c = 0; c < 4; ++c) norm += (double)qi[c] * qi[c];
-  norm = std::max(std::sqrt(norm), 1e-12);
-  for (int c = 0; c < 4; ++c) q[c] = qi[c] / norm;
-  return norm;
-}
-
-MR_INLINE void mat_vec(const double* K, const double v[3], double out[3]) {
-  for (int r = 0; r < 3; ++r) out[r] = K[3 * r] * v[0] + K[3 * r + 1] * v[1] + K[3 * r + 2] * v[2];
-}
-
-MR_INLINE void mat_t_vec(const double* K, const double v[3], double out[3]) {
-  for (int c = 0; c < 3; ++c) out[c] = K[c] * v[0] + K[3 + c] * v[1] + K[6 + c] * v[2];
-}
-
-}  // namespace
-
 // ln(x) for x >= 1e-30, to ~1e-12 relative, in a form compilers vectorise (libm's log is a call
 // that blocks vectorisation without fast-math): x = m 2^e, ln m = 2 atanh((m - 1) / (m + 1)).
-static MR_INLINE double log_positive(double x) {
+MR_INLINE double log_positive(double x) {
   int64_t bits;
   std::memcpy(&bits, &x, sizeof(bits));
   const int64_t mbits = (bits & 0xfffffffffffffLL) | 0x3ff0000000000000LL;  // m in [1, 2)
@@ -67,7 +29,7 @@ static MR_INLINE double log_positive(double x) {
   return e * 0.69314718055994530942 + 2.0 * s * (1.0 + p);
 }
 
-static MR_INLINE double max3(double a, double b, double c) { return std::max(a, std::max(b, c)); }
+MR_INLINE double max3(double a, double b, double c) { return std::max(a, std::max(b, c)); }
 
 // The per-surfel values project_all computes, structure of arrays over a chunk of surfels.
 constexpr int kChunk = 64;
@@ -79,7 +41,7 @@ struct ProjChunk {
 };
 
 // One chunk, branch-free and with scalar locals only, so that the loop vectorises across surfels.
-static void project_chunk(const Plan& plan, const float* MR_RESTRICT opacities, int64_t i0, int n, ProjChunk& out) {
+void project_chunk(const Plan& plan, const float* MR_RESTRICT opacities, int64_t i0, int n, ProjChunk& out) {
   for (int t = 0; t < n; ++t) {
     const int64_t i = i0 + t;
     for (int c = 0; c < 4; ++c) out.in[c][t] = plan.quats[4 * i + c];
@@ -186,6 +148,8 @@ static void project_chunk(const Plan& plan, const float* MR_RESTRICT opacities, 
   }
 }
 
+}  // namespace
+
 void project_all(Plan& plan, const float* opacities) {
   const int64_t M = plan.M;
   plan.rt.resize(9 * M);
@@ -252,57 +216,100 @@ void sort_visible(Plan& plan) {
   plan.n = (int64_t)plan.sel.size();
 }
 
-void project_backward_one(const Plan& plan, int64_t i, const double* g_rt, const double* g_center,
-                          const float* g_normal, float* g_means, float* g_quats, float* g_scales,
-                          float* g_means2d) {
-  const double* K = plan.K;
-  double q[4];
-  const double norm = unit_quat(&plan.quats[4 * i], q);
-  const Rot R = rotation(q);
-  const double p[3] = {plan.means[3 * i], plan.means[3 * i + 1], plan.means[3 * i + 2]};
-  const double su = plan.scales[2 * i], sv = plan.scales[2 * i + 1];
-  const double z = std::max(p[2], 1e-12);
-  double cp[3];
-  mat_vec(K, p, cp);
-  // rt[r][0] = (K s_u t_u)_r, rt[r][1] = (K s_v t_v)_r, rt[r][2] = (K p)_r; centre = (K p)_xy / z.
-  const double g_cu[3] = {g_rt[0], g_rt[3], g_rt[6]};
-  const double g_cv[3] = {g_rt[1], g_rt[4], g_rt[7]};
-  const double g_cp[3] = {g_rt[2] + g_center[0] / z, g_rt[5] + g_center[1] / z, g_rt[8]};
-  double gp[3];
-  mat_t_vec(K, g_cp, gp);
-  gp[2] -= (g_center[0] * cp[0] + g_center[1] * cp[1]) / (z * z);
-  for (int c = 0; c < 3; ++c) g_means[c] = (float)gp[c];
-  // means2d shifts (K p)_x by (W/2) z per NDC unit (and y by H/2): the densification signal.
-  g_means2d[0] = (float)(0.5 * plan.f.width * z * g_cp[0]);
-  g_means2d[1] = (float)(0.5 * plan.f.height * z * g_cp[1]);
-
-  double kt_gu[3], kt_gv[3];
-  mat_t_vec(K, g_cu, kt_gu);
-  mat_t_vec(K, g_cv, kt_gv);
-  const double tu[3] = {R.m[0][0], R.m[1][0], R.m[2][0]};
-  const double tv[3] = {R.m[0][1], R.m[1][1], R.m[2][1]};
-  g_scales[0] = (float)(kt_gu[0] * tu[0] + kt_gu[1] * tu[1] + kt_gu[2] * tu[2]);
-  g_scales[1] = (float)(kt_gv[0] * tv[0] + kt_gv[1] * tv[1] + kt_gv[2] * tv[2]);
-  // G = dL/dR, columns dL/dt_u, dL/dt_v, dL/dn.
-  double G[3][3];
-  const double flip = plan.facing[i];
-  for (int r = 0; r < 3; ++r) {
-    G[r][0] = su * kt_gu[r];
-    G[r][1] = sv * kt_gv[r];
-    G[r][2] = flip * g_normal[r];
+void project_backward_chunk(const Plan& plan, int64_t i0, int n, SurfelGradChunk& c) {
+  // Gather the chunk's per-surfel inputs into structure-of-arrays doubles (strided loads in the
+  // vector loop below would stop it vectorising).
+  double in[26][kGradChunk];
+  for (int t = 0; t < n; ++t) {
+    const int64_t i = i0 + t;
+    for (int k = 0; k < 4; ++k) in[k][t] = plan.quats[4 * i + k];
+    for (int k = 0; k < 3; ++k) in[4 + k][t] = plan.means[3 * i + k];
+    for (int k = 0; k < 2; ++k) in[7 + k][t] = plan.scales[2 * i + k];
+    for (int k = 0; k < 3; ++k) in[9 + k][t] = plan.rt[9 * i + 6 + k];
+    for (int k = 0; k < 6; ++k) in[12 + k][t] = plan.huv[6 * i + k];
+    in[18][t] = plan.centers[2 * i];
+    in[19][t] = plan.centers[2 * i + 1];
+    in[20][t] = plan.kscale[i];
+    in[21][t] = plan.facing[i];
   }
-  const double w = q[0], x = q[1], y = q[2], zq = q[3];
-  double gq[4];
-  gq[0] = 2 * (-zq * G[0][1] + y * G[0][2] + zq * G[1][0] - x * G[1][2] - y * G[2][0] + x * G[2][1]);
-  gq[1] = 2 * (y * G[0][1] + zq * G[0][2] + y * G[1][0] - 2 * x * G[1][1] - w * G[1][2] + zq * G[2][0] +
-               w * G[2][1] - 2 * x * G[2][2]);
-  gq[2] = 2 * (-2 * y * G[0][0] + x * G[0][1] + w * G[0][2] + x * G[1][0] + zq * G[1][2] - w * G[2][0] +
-               zq * G[2][1] - 2 * y * G[2][2]);
-  gq[3] = 2 * (-2 * zq * G[0][0] - w * G[0][1] + x * G[0][2] + w * G[1][0] - 2 * zq * G[1][1] + y * G[1][2] +
-               x * G[2][0] + y * G[2][1]);
-  // Through q / |q|: (g - q (q . g)) / |q| (the clamp, where active, has no gradient).
-  const double dot = (norm > 1e-12) ? gq[0] * q[0] + gq[1] * q[1] + gq[2] * q[2] + gq[3] * q[3] : 0.0;
-  for (int c = 0; c < 4; ++c) g_quats[c] = (float)((gq[c] - q[c] * dot) / norm);
+  const double k00 = plan.K[0], k01 = plan.K[1], k02 = plan.K[2], k10 = plan.K[3], k11 = plan.K[4];
+  const double k12 = plan.K[5], k20 = plan.K[6], k21 = plan.K[7], k22 = plan.K[8];
+  const double half_w = 0.5 * plan.f.width, half_h = 0.5 * plan.f.height;
+#pragma omp simd
+  for (int t = 0; t < n; ++t) {
+    const double ks = in[20][t];
+    // dL/d(A, B, C) of q = dx A + dy B + C with A = T_w x H_v, B = H_u x T_w, C = H_u x H_v,
+    // H_u = c_x T_w - T_u, H_v = c_y T_w - T_v (c a constant reference point); for
+    // L = g . (a x b), dL/da = b x g and dL/db = g x a. In double: the terms cancel.
+    const double ga0 = ks * c.sums[G_A][t], ga1 = ks * c.sums[G_A + 1][t], ga2 = ks * c.sums[G_A + 2][t];
+    const double gb0 = ks * c.sums[G_B][t], gb1 = ks * c.sums[G_B + 1][t], gb2 = ks * c.sums[G_B + 2][t];
+    const double gc0 = ks * c.sums[G_C][t], gc1 = ks * c.sums[G_C + 1][t], gc2 = ks * c.sums[G_C + 2][t];
+    const double w0 = in[9][t], w1 = in[10][t], w2 = in[11][t];
+    const double u0 = in[12][t], u1 = in[13][t], u2 = in[14][t];  // H_u
+    const double v0 = in[15][t], v1 = in[16][t], v2 = in[17][t];  // H_v
+    // d_hu = T_w x GB + H_v x GC; d_hv = GA x T_w + GC x H_u; d_tw = H_v x GA + GB x H_u.
+    const double dhu0 = (w1 * gb2 - w2 * gb1) + (v1 * gc2 - v2 * gc1);
+    const double dhu1 = (w2 * gb0 - w0 * gb2) + (v2 * gc0 - v0 * gc2);
+    const double dhu2 = (w0 * gb1 - w1 * gb0) + (v0 * gc1 - v1 * gc0);
+    const double dhv0 = (ga1 * w2 - ga2 * w1) + (gc1 * u2 - gc2 * u1);
+    const double dhv1 = (ga2 * w0 - ga0 * w2) + (gc2 * u0 - gc0 * u2);
+    const double dhv2 = (ga0 * w1 - ga1 * w0) + (gc0 * u1 - gc1 * u0);
+    const double dtw0 = (v1 * ga2 - v2 * ga1) + (gb1 * u2 - gb2 * u1);
+    const double dtw1 = (v2 * ga0 - v0 * ga2) + (gb2 * u0 - gb0 * u2);
+    const double dtw2 = (v0 * ga1 - v1 * ga0) + (gb0 * u1 - gb1 * u0);
+    const double cx = in[18][t], cy = in[19][t];
+    // dL/d(ray transform): rows T_u, T_v, T_w (columns: K s_u t_u, K s_v t_v, K p).
+    const double gtu0 = -dhu0, gtu1 = -dhu1, gtu2 = -dhu2;
+    const double gtv0 = -dhv0, gtv1 = -dhv1, gtv2 = -dhv2;
+    const double gtw0 = dtw0 + cx * dhu0 + cy * dhv0 + c.sums[G_TW][t];
+    const double gtw1 = dtw1 + cx * dhu1 + cy * dhv1 + c.sums[G_TW + 1][t];
+    const double gtw2 = dtw2 + cx * dhu2 + cy * dhv2 + c.sums[G_TW + 2][t];
+    const double gcx = c.sums[G_CX][t], gcy = c.sums[G_CY][t];
+
+    // The projection: centre = (K p)_xy / z, z = p_z.
+    double qw = in[0][t], qx = in[1][t], qy = in[2][t], qz = in[3][t];
+    const double norm = std::max(std::sqrt(qw * qw + qx * qx + qy * qy + qz * qz), 1e-12);
+    const double inv_norm = 1.0 / norm;
+    qw *= inv_norm, qx *= inv_norm, qy *= inv_norm, qz *= inv_norm;
+    const double r00 = 1 - 2 * (qy * qy + qz * qz), r01 = 2 * (qx * qy - qw * qz);
+    const double r10 = 2 * (qx * qy + qw * qz), r11 = 1 - 2 * (qx * qx + qz * qz);
+    const double r20 = 2 * (qx * qz - qw * qy), r21 = 2 * (qy * qz + qw * qx);
+    const double px = in[4][t], py = in[5][t], pz = in[6][t];
+    const double su = in[7][t], sv = in[8][t];
+    const double z = std::max(pz, 1e-12), inv_z = 1.0 / z;
+    const double cp0 = k00 * px + k01 * py + k02 * pz, cp1 = k10 * px + k11 * py + k12 * pz;
+    // dL/d(K p), the centre's share included; then through K: dL/dp = K^T dL/d(K p).
+    const double gp0 = gtu2 + gcx * inv_z, gp1 = gtv2 + gcy * inv_z, gp2 = gtw2;
+    c.out[0][t] = (float)(k00 * gp0 + k10 * gp1 + k20 * gp2);
+    c.out[1][t] = (float)(k01 * gp0 + k11 * gp1 + k21 * gp2);
+    c.out[2][t] = (float)(k02 * gp0 + k12 * gp1 + k22 * gp2 - (gcx * cp0 + gcy * cp1) * inv_z * inv_z);
+    // means2d shifts (K p)_x by (W/2) z per NDC unit (and y by H/2): the densification signal.
+    c.out[9][t] = (float)(half_w * z * gp0);
+    c.out[10][t] = (float)(half_h * z * gp1);
+    // Columns K s_u t_u and K s_v t_v: dL/dt_u = s_u K^T g_u, dL/ds_u = t_u . K^T g_u.
+    // (Column u of the ray transform is (T_u.x, T_v.x, T_w.x), column v the .y entries.)
+    const double ku0 = k00 * gtu0 + k10 * gtv0 + k20 * gtw0, ku1 = k01 * gtu0 + k11 * gtv0 + k21 * gtw0;
+    const double ku2 = k02 * gtu0 + k12 * gtv0 + k22 * gtw0;
+    const double kv0 = k00 * gtu1 + k10 * gtv1 + k20 * gtw1, kv1 = k01 * gtu1 + k11 * gtv1 + k21 * gtw1;
+    const double kv2 = k02 * gtu1 + k12 * gtv1 + k22 * gtw1;
+    c.out[7][t] = (float)(ku0 * r00 + ku1 * r10 + ku2 * r20);
+    c.out[8][t] = (float)(kv0 * r01 + kv1 * r11 + kv2 * r21);
+    // G = dL/dR: columns dL/dt_u, dL/dt_v, dL/dn (the normal flipped to face the camera).
+    const double flip = in[21][t];
+    const double G00 = su * ku0, G10 = su * ku1, G20 = su * ku2;
+    const double G01 = sv * kv0, G11 = sv * kv1, G21 = sv * kv2;
+    const double G02 = flip * c.sums[G_N][t], G12 = flip * c.sums[G_N + 1][t], G22 = flip * c.sums[G_N + 2][t];
+    const double gqw = 2 * (-qz * G01 + qy * G02 + qz * G10 - qx * G12 - qy * G20 + qx * G21);
+    const double gqx = 2 * (qy * G01 + qz * G02 + qy * G10 - 2 * qx * G11 - qw * G12 + qz * G20 + qw * G21 - 2 * qx * G22);
+    const double gqy = 2 * (-2 * qy * G00 + qx * G01 + qw * G02 + qx * G10 + qz * G12 - qw * G20 + qz * G21 - 2 * qy * G22);
+    const double gqz = 2 * (-2 * qz * G00 - qw * G01 + qx * G02 + qw * G10 - 2 * qz * G11 + qy * G12 + qx * G20 + qy * G21);
+    // Through q / |q|: (g - q (q . g)) / |q| (where the clamp holds it has no gradient).
+    const double dot = norm > 1e-12 ? gqw * qw + gqx * qx + gqy * qy + gqz * qz : 0.0;
+    c.out[3][t] = (float)((gqw - qw * dot) * inv_norm);
+    c.out[4][t] = (float)((gqx - qx * dot) * inv_norm);
+    c.out[5][t] = (float)((gqy - qy * dot) * inv_norm);
+    c.out[6][t] = (float)((gqz - qz * dot) * inv_norm);
+  }
 }
 
 }  // namespace mr

@@ -60,8 +60,19 @@ def _rss_kb() -> Optional[int]:
         return None
 
 
+def _trim_heap() -> None:
+    """Return freed heap memory to the OS (glibc), so RSS is what is live before a measurement."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):
+        pass
+
+
 class PeakMemory:
-    """Peak memory rise over a block: CUDA allocator peak, or the process peak RSS on CPU."""
+    """Peak memory rise over a block: CUDA allocator peak, or the process peak RSS on CPU (heap
+    trimmed first, so memory the allocator kept from earlier runs does not hide the rise)."""
 
     def __init__(self, device: str) -> None:
         self.device = device
@@ -72,6 +83,10 @@ class PeakMemory:
             torch.cuda.reset_peak_memory_stats()
             self.base = torch.cuda.memory_allocated()
         else:
+            import gc
+
+            gc.collect()
+            _trim_heap()
             try:
                 Path("/proc/self/clear_refs").write_text("5")  # resets VmHWM to the current RSS
             except OSError:

@@ -6,10 +6,11 @@ Pipeline (each step its own module):
     2. ``torch_binning.bin_surfels``: per 4x4 tile the surfels whose exact footprint reaches it,
        in compositing order (no autograd; integer work).
     3. ``torch_composite``: front-to-back compositing in (tiles x list block x tile pixels)
-       blocks with a custom backward that recomputes each block instead of storing pairs.
+       blocks (the pair math is ``torch_pairs``) with a custom backward that recomputes each
+       block instead of storing pairs; ``torch_parallel`` runs chunks of tiles on CPU threads.
 
 The per-surfel parameters handed to step 3 (the homogeneous-plane intersection written about
-the projected centre, see ``torch_composite``) are built here with autograd, so gradients reach
+the projected centre, see ``torch_pairs``) are built here with autograd, so gradients reach
 means, quats, scales, opacities, features, the background and ``means2d`` through ordinary torch.
 
 Memory: the blocks in flight hold at most ``memory_budget_mb`` worth of per-pair temporaries
@@ -32,13 +33,12 @@ from moomins.rasterizers.projection import ProjectedSurfels, project_surfels
 from moomins.rasterizers.torch_binning import TileBins, bin_surfels
 from moomins.rasterizers.torch_parallel import ChunkWorkers, IntraOpGate
 from moomins.rasterizers.torch_composite import (
-    N_GEO,
     CompositeResult,
     Schedule,
     composite_backward,
     composite_forward,
-    dummy_geo_row,
 )
+from moomins.rasterizers.torch_pairs import N_GEO, dummy_geo_row
 from moomins.registry import RASTERIZERS
 
 DEFAULT_TILE = 4
@@ -91,6 +91,8 @@ def rasterize_torch(
         # The budget is shared by the workers (each holds one block's buffers at a time).
         per_worker = memory_budget_mb / workers.workers
         pairs_per_block = max(1, int(per_worker * 2**20 / (_TEMPORARIES_PER_PAIR * itemsize)))
+        # A block is at least one tile; below that, the list step shrinks to fit the budget.
+        block = max(1, min(block, pairs_per_block // (tile * tile)))
         setup = (width, height, near, far, block, pairs_per_block, features.shape[1])
         outs = _Composite.apply(geo, vals, bg, bins, setup, meta, workers)
     feat, alpha, normal, depth, median, distortion = outs

@@ -108,10 +108,11 @@ def _tile_row_spans(proj: ProjectedSurfels, tile: int,
             & (box_all[:, 3] > box_all[:, 1]))
     keep = torch.nonzero(live).squeeze(1)
     ids = order.index_select(0, keep)  # visible surfels in compositing order
-    box = box_all.index_select(0, keep).T.contiguous()  # (4, S): x0, y0, x1, y1
-    coef = _row_coefficients(proj, ids)  # (9, S) float64
+    table, rows = _row_coefficients(proj, ids, box_all.index_select(0, keep))
+
     def spans(i: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        return _spans_of(ids[i:i + _BIN_CHUNK], box[:, i:i + _BIN_CHUNK], coef[:, i:i + _BIN_CHUNK], tile)
+        j = slice(i, i + _BIN_CHUNK)
+        return _spans_of(ids[j], table[:, j], rows[:, j], tile)
 
     starts = range(0, ids.shape[0], _BIN_CHUNK)
     parts = workers.map(spans, starts) if workers is not None else [spans(i) for i in starts]
@@ -121,39 +122,37 @@ def _tile_row_spans(proj: ProjectedSurfels, tile: int,
     return tuple(torch.cat(column) for column in zip(*parts))  # type: ignore[return-value]
 
 
-def _spans_of(ids: Tensor, box: Tensor, coef: Tensor, tile: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``_tile_row_spans`` for one chunk of surfels (box (4,S), coef (9,S))."""
+def _spans_of(ids: Tensor, table: Tensor, rows: Tensor, tile: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``_tile_row_spans`` for one chunk: table (10, S) float32, rows (2, S) int64 [y0, y1)."""
     device = ids.device
-    f64 = torch.float64
-    box_x0, box_y0, box_x1, box_y1 = box.unbind(0)
-    rows_per = box_y1 - box_y0
+    y0, y1 = rows.unbind(0)
+    rows_per = y1 - y0
     owner = repeat_index(rows_per)
     first_row = torch.cumsum(rows_per, 0) - rows_per
-    y = (box_y0 - first_row).index_select(0, owner) + torch.arange(owner.shape[0], device=device)
-    inv_a, b1, b0, c2, c1, c0, cx, cy, half2 = (row.index_select(0, owner) for row in coef)
-    dy = y.to(f64).sub_(cy)
-    # Splat ellipse on this row: a x'^2 + 2 b x' + c <= 0 with x' = x - c_x. A negative
-    # discriminant (row misses the ellipse) or a row outside the disc gives NaN through sqrt,
-    # and fmin/fmax then ignore that part; a row missing both stays NaN and is dropped below.
-    b = b1.mul_(dy).add_(b0)
-    c = c2.mul_(dy).add_(c1, alpha=2.0).mul_(dy).add_(c0)
-    root = torch.mul(b, b).sub_(c.div_(inv_a)).sqrt_()
-    half = half2.sub_(dy.mul_(dy)).sqrt_()  # low-pass disc 2 |(x, y) - c|^2 <= rho_cut
-    lo = torch.fmin(torch.add(b, root).mul_(inv_a).neg_(), half.neg()).add_(cx)
-    hi = torch.fmax(root.sub_(b).mul_(inv_a), half).add_(cx)
-    x_lo = lo.sub_(INTERVAL_MARGIN_PX).ceil_().clamp_min_(box_x0.index_select(0, owner).to(f64))
-    x_hi = hi.add_(INTERVAL_MARGIN_PX).floor_().clamp_max_(box_x1.index_select(0, owner).to(f64) - 1)
+    y = (y0 - first_row).index_select(0, owner) + torch.arange(owner.shape[0], device=device)
+    k0, k1, d0, d1, d2, cx, cy, r2, x_min, x_max = table.index_select(1, owner)
+    dy = y.to(table.dtype).sub_(cy)
+    # Splat ellipse: centre line k0 + k1 dy, half-width^2 d0 + d1 dy + d2 dy^2; low-pass disc:
+    # half-width^2 r2 - dy^2. A negative half-width^2 (the row misses it) gives NaN through sqrt,
+    # which fmin/fmax ignore; a row that misses both stays NaN and is dropped below.
+    centre = k1.mul_(dy).add_(k0)
+    half = d2.mul_(dy).add_(d1).mul_(dy).add_(d0).sqrt_()
+    disc = r2.sub_(dy.mul_(dy)).sqrt_()
+    lo = torch.fmin(centre - half, cx - disc)
+    hi = torch.fmax(centre.add_(half), cx.add_(disc))
+    x_lo = lo.sub_(INTERVAL_MARGIN_PX).ceil_().clamp_min_(x_min)
+    x_hi = hi.add_(INTERVAL_MARGIN_PX).floor_().clamp_max_(x_max)
     hit = torch.nonzero(x_hi >= x_lo).squeeze(1)  # rows where some pixel can reach 1/255
     owner, y = owner.index_select(0, hit), y.index_select(0, hit)
-    tx_lo = torch.div(x_lo.index_select(0, hit), tile, rounding_mode="floor").to(torch.int64)
-    tx_hi = torch.div(x_hi.index_select(0, hit), tile, rounding_mode="floor").to(torch.int64)
+    inv_tile = 1.0 / tile
+    tx_lo = x_lo.index_select(0, hit).mul_(inv_tile).floor_().to(torch.int64)
+    tx_hi = x_hi.index_select(0, hit).mul_(inv_tile).floor_().to(torch.int64)
 
     # Merge the rows of one tile row: the hull of their intervals, per (surfel, tile row).
-    first_tile_row = torch.div(box_y0, tile, rounding_mode="floor")
-    n_tile_rows = torch.div(box_y1 - 1, tile, rounding_mode="floor") - first_tile_row + 1
+    first_tile_row = torch.div(y0, tile, rounding_mode="floor")
+    n_tile_rows = torch.div(y1 - 1, tile, rounding_mode="floor") - first_tile_row + 1
     slot_base = torch.cumsum(n_tile_rows, 0) - n_tile_rows
-    slot = ((slot_base - first_tile_row).index_select(0, owner)
-            + torch.div(y, tile, rounding_mode="floor"))
+    slot = (slot_base - first_tile_row).index_select(0, owner) + torch.div(y, tile, rounding_mode="floor")
     n_slots = int(n_tile_rows.sum())
     lo_t = torch.full((n_slots,), torch.iinfo(torch.int64).max, dtype=torch.int64, device=device)
     hi_t = torch.full((n_slots,), -1, dtype=torch.int64, device=device)
@@ -165,13 +164,24 @@ def _spans_of(ids: Tensor, box: Tensor, coef: Tensor, tile: int) -> tuple[Tensor
     return ids.index_select(0, slot_owner), slot_row, lo_t.index_select(0, used), hi_t.index_select(0, used) + 1
 
 
-def _row_coefficients(proj: ProjectedSurfels, ids: Tensor) -> Tensor:
-    """(9, S) float64 per surfel: 1/a, b1, b0, c2, c1, c0, c_x, c_y, rho_cut / 2.
+# rho_cut is inflated by this relative amount for the float32 row arithmetic: the solved
+# footprint is then a hair larger than the exact one, never smaller (rounding stays conservative).
+_RHO_SLACK = 1e-4
+
+
+def _row_coefficients(proj: ProjectedSurfels, ids: Tensor, box: Tensor) -> tuple[Tensor, Tensor]:
+    """Per surfel: the row-interval table (10, S) float32 and the rows to visit (2, S) int64.
 
     With q = h_u x h_v linear in the pixel, written about the centre as
     q = x' col_x + y' col_y + q_c (col_x = T_v x T_w, col_y = T_w x T_u, q_c = q at the centre),
-    the ellipse rho_3d <= rho_cut is q_x^2 + q_y^2 - rho_cut q_z^2 <= 0, i.e. on row y' the
-    quadratic a x'^2 + 2 b x' + c <= 0 with b = b1 y' + b0 and c = c2 y'^2 + 2 c1 y' + c0.
+    the ellipse rho_3d <= rho_cut is q_x^2 + q_y^2 - rho_cut q_z^2 <= 0: on row y' the quadratic
+    a x'^2 + 2 b x' + c <= 0 with b = b1 y' + b0, c = c2 y'^2 + 2 c1 y' + c0. Its interval has
+    centre -b/a (linear in y') and half-width^2 (b^2 - a c)/a^2 (quadratic in y'); both are
+    expanded here in float64, so a row costs a few float32 operations. Table rows: k0 (centre at
+    y' = 0, absolute x), k1, d0, d1, d2 (half-width^2 coefficients), c_x, c_y, r2 = rho_cut/2
+    (the low-pass disc), x_min, x_max (the box's pixel columns). Rows to visit: those where the
+    ellipse or the disc has a real interval, within the box. Where a <= 0 the region is unbounded
+    along rows (an ellipse reaching behind the camera): every row and column of the box is kept.
     """
     f64 = torch.float64
     t = proj.ray_transforms.detach().reshape(-1, 9).index_select(0, ids).to(f64).T.contiguous()
@@ -183,24 +193,45 @@ def _row_coefficients(proj: ProjectedSurfels, ids: Tensor) -> Tensor:
     col_x, col_y, col_1 = cross(tv, tw), cross(tw, tu), cross(tu, tv)
     centre = proj.centers.detach().index_select(0, ids).to(f64).T.contiguous()
     q_c = centre[0] * col_x + centre[1] * col_y + col_1
-    rho_cut = proj.rho_cut.index_select(0, ids).to(f64).clamp_min(0.0)
+    rho_cut = proj.rho_cut.index_select(0, ids).to(f64).clamp_min(0.0) * (1.0 + _RHO_SLACK) + _RHO_SLACK
 
     def form(p: Tensor, q: Tensor) -> Tensor:
         return p[0] * q[0] + p[1] * q[1] - rho_cut * p[2] * q[2]
 
-    a = form(col_x, col_x)
-    coef = torch.stack([
-        a, form(col_x, col_y), form(col_x, q_c), form(col_y, col_y), form(col_y, q_c), form(q_c, q_c),
-        centre[0], centre[1], rho_cut / 2.0,
-    ])
-    # a <= 0: the region is unbounded along rows (an ellipse reaching behind the camera). Such a
-    # surfel keeps every row of its box whole: a = 1, b = 0, c = -huge gives the interval (-huge, huge).
-    unbounded = ~(a > 0)
-    if bool(unbounded.any()):
-        patch = torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0, -1e300], dtype=f64, device=a.device)
-        coef[:6] = torch.where(unbounded[None, :], patch[:, None], coef[:6])
-    coef[0] = 1.0 / coef[0]  # rows use 1 / a
-    return coef
+    a, b1, b0 = form(col_x, col_x), form(col_x, col_y), form(col_x, q_c)
+    c2, c1, c0 = form(col_y, col_y), form(col_y, q_c), form(q_c, q_c)
+    bounded = a > 0
+    inv_a = 1.0 / torch.where(bounded, a, torch.ones_like(a))
+    k0, k1 = -b0 * inv_a, -b1 * inv_a
+    d2 = (b1 * b1 - a * c2) * inv_a * inv_a
+    d1 = 2.0 * (b1 * b0 - a * c1) * inv_a * inv_a
+    d0 = (b0 * b0 - a * c0) * inv_a * inv_a
+    huge = torch.full_like(a, 1e12)
+    zero = torch.zeros_like(a)
+    k0, k1 = torch.where(bounded, k0, zero), torch.where(bounded, k1, zero)
+    d0 = torch.where(bounded, d0, huge)
+    d1, d2 = torch.where(bounded, d1, zero), torch.where(bounded, d2, zero)
+    # Rows: where d0 + d1 y' + d2 y'^2 >= 0 (d2 < 0 for a bounded ellipse) or |y'| <= sqrt(r2).
+    r2 = rho_cut / 2.0
+    disc_y = torch.sqrt(r2)
+    root = torch.sqrt((d1 * d1 - 4.0 * d2 * d0).clamp_min(0.0))
+    closed = bounded & (d2 < 0)
+    safe = torch.where(closed, 2.0 * d2, -torch.ones_like(d2))
+    e_lo = torch.where(closed, (-d1 + root) / safe, torch.full_like(a, -1e12))
+    e_hi = torch.where(closed, (-d1 - root) / safe, torch.full_like(a, 1e12))
+    empty = closed & (d1 * d1 - 4.0 * d2 * d0 < 0)  # the ellipse has no row at all
+    e_lo = torch.where(empty, torch.full_like(a, 1e12), e_lo)
+    e_hi = torch.where(empty, torch.full_like(a, -1e12), e_hi)
+    y_lo = torch.minimum(e_lo, -disc_y) + centre[1]
+    y_hi = torch.maximum(e_hi, disc_y) + centre[1]
+    box = box.to(torch.int64)
+    row0 = torch.ceil(y_lo - INTERVAL_MARGIN_PX).clamp(-1e9, 1e9).to(torch.int64)
+    row1 = torch.floor(y_hi + INTERVAL_MARGIN_PX).clamp(-1e9, 1e9).to(torch.int64) + 1
+    row0 = torch.maximum(row0, box[:, 1])
+    row1 = torch.maximum(torch.minimum(row1, box[:, 3]), row0)
+    table = torch.stack([k0 + centre[0], k1, d0, d1, d2, centre[0], centre[1], r2,
+                         box[:, 0].to(f64), (box[:, 2] - 1).to(f64)]).to(torch.float32)
+    return table.contiguous(), torch.stack([row0, row1]).contiguous()
 
 
 __all__ = ["TileBins", "bin_surfels", "repeat_index"]

@@ -16,15 +16,7 @@ nothing). The median pair is likewise found from a prefix count: T drops only at
 pairs, so the last contributing pair with incoming T > 0.5 is the pair where T_incl first falls
 to <= 0.5, or, if T never does, the last contributing pair of the list.
 
-The per-surfel parameters (``geo`` columns, :data:`GEO_COLUMNS`) are the homogeneous-plane
-intersection written about the projected centre c: with (x', y') = (x, y) - c,
-    q_x = A00 x' + A01 y',  q_y = A10 x' + A11 y',  q_z = qzc + A20 x' + A21 y',
-where A's columns are T_v x T_w and T_w x T_u and qzc = det(M) / z_c (q at the centre is
-(0, 0, det/z_c)); u = q_x/q_z, v = q_y/q_z and the intersection depth is det(M)/q_z. This is
-algebraically the 2DGS definition; centring removes the cancellation of large pixel coordinates,
-and the columns are scaled per surfel (ratios are unchanged) so nothing overflows. Grazing
-pairs need no branch: rho_3d is clamped at 1e4 (with 1/q_z bounded), and a pair with
-rho_3d >= 1e4 either takes rho_2d or has alpha = 0, exactly as with rho_3d = inf.
+The pairs themselves are evaluated by ``torch_pairs.evaluate``.
 
 The backward recomputes each block (nothing per pair is stored) and walks the blocks back to
 front, carrying per pixel the suffix sum S_k = sum_{j>k} w_j g_j + T_final b, g_j = dL/dw_j;
@@ -37,28 +29,20 @@ from dataclasses import dataclass
 from typing import Optional
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor
 
-from moomins.rasterizers.base import ALPHA_MAX, ALPHA_MIN, MEDIAN_T, PARALLEL_RATIO, T_STOP
+from moomins.rasterizers.base import ALPHA_MAX, ALPHA_MIN, MEDIAN_T, PARALLEL_RATIO
 from moomins.rasterizers.torch_binning import TileBins
+from moomins.rasterizers.torch_pairs import (
+    N_GEO,
+    RQ_CLAMP,
+    Entries,
+    Pixels,
+    Workspace,
+    evaluate,
+    threshold_below,
+)
 from moomins.rasterizers.torch_parallel import ChunkWorkers
-
-GEO_COLUMNS = ("A00", "A01", "A10", "A11", "A20", "A21", "qzc", "det", "cx", "cy", "zc", "opacity")
-N_GEO = len(GEO_COLUMNS)
-_RQ_CLAMP = 1e30  # bound on |1/q_z| (q is scaled to at most 1 per surfel): no inf, no NaN
-
-
-def dummy_geo_row(dtype: torch.dtype, device: torch.device) -> Tensor:
-    """(1, N_GEO) parameters of the padding surfel: opacity 0, so it never contributes."""
-    row = torch.zeros(1, N_GEO, dtype=dtype, device=device)
-    row[0, GEO_COLUMNS.index("qzc")] = 1.0
-    row[0, GEO_COLUMNS.index("zc")] = 1.0
-    return row
-
-
-Block = tuple[Tensor, int, Tensor]  # positions (n,) into Schedule.tiles, list start, T at start (n,P)
-
 
 @dataclass
 class Schedule:
@@ -92,114 +76,6 @@ class CompositeResult:
 
 
 _STATE = ("values", "alpha", "depth_sum", "ndc_mean", "ndc_m2", "median", "median_pos", "t_final")
-
-
-class _Workspace:
-    """Reusable (n, L, P) buffers: fresh large allocations are what is slow here."""
-
-    def __init__(self, size: int, dtype: torch.dtype, device: torch.device) -> None:
-        self.size, self.dtype, self.device = size, dtype, device
-        self._buffers: dict[str, Tensor] = {}
-
-    def get(self, name: str, shape: tuple[int, ...]) -> Tensor:
-        numel = 1
-        for s in shape:
-            numel *= s
-        buf = self._buffers.get(name)
-        if buf is None or buf.numel() < numel:
-            buf = torch.empty(max(numel, self.size), dtype=self.dtype, device=self.device)
-            self._buffers[name] = buf
-        return buf[:numel].view(shape)
-
-
-class _Entries:
-    """One block's entries: surfel ids (n,L), their parameters and tile-relative offsets."""
-
-    def __init__(self, bins: TileBins, tiles: Tensor, start: int, length: int, geo: Tensor) -> None:
-        dummy = geo.shape[0] - 1
-        pos = torch.arange(start, start + length, device=tiles.device)
-        valid = pos[None, :] < bins.counts.index_select(0, tiles)[:, None]
-        entry = bins.offsets.index_select(0, tiles)[:, None] + pos[None, :]
-        entry = torch.where(valid, entry, torch.zeros_like(entry))
-        ids = (bins.surfel_ids.index_select(0, entry.view(-1)).view(entry.shape) if bins.n_entries
-               else torch.zeros_like(entry))
-        self.ids = torch.where(valid, ids, torch.full_like(ids, dummy))
-        n = tiles.shape[0]
-        # (N_GEO, n, L), each column contiguous: the per-entry arithmetic then runs on plain
-        # contiguous arrays (strided column views made those small ops several times slower).
-        self.cols = geo.index_select(0, self.ids.view(-1)).T.contiguous().view(N_GEO, n, length)
-        self.col = {name: self.cols[i] for i, name in enumerate(GEO_COLUMNS)}
-        t = bins.tile
-        tile_x = (tiles % bins.tiles_x) * t
-        tile_y = torch.div(tiles, bins.tiles_x, rounding_mode="floor") * t
-        self.x0c = tile_x.to(geo.dtype)[:, None] - self.col["cx"]  # (n, L): x - c_x at dx = 0
-        self.y0c = tile_y.to(geo.dtype)[:, None] - self.col["cy"]
-
-
-class _Pixels:
-    """Pixel offsets of a t x t tile, p = dy * t + dx, and the basis of the affine planes."""
-
-    def __init__(self, tile: int, dtype: torch.dtype, device: torch.device) -> None:
-        offs = torch.arange(tile, dtype=dtype, device=device)
-        self.dx = offs.repeat(tile)
-        self.dy = offs.repeat_interleave(tile)
-        ones = torch.ones_like(self.dx)
-        self.basis = torch.stack([self.dx, self.dy, ones], 1)  # (P,3), for the backward's sums
-        # Planes: value(p) = c0 + c1 dx + c2 dy + c3 * 2 (dx^2 + dy^2).
-        self.planes = torch.stack([ones, self.dx, self.dy, 2.0 * (self.dx ** 2 + self.dy ** 2)])
-
-
-def _threshold_below(value: float, dtype: torch.dtype) -> float:
-    """The largest number of ``dtype`` below ``value``: x > it  <=>  x >= value (for F.threshold)."""
-    v = torch.tensor(value, dtype=dtype)
-    return float(torch.nextafter(v, torch.zeros_like(v)))
-
-
-# exp(-RHO_EXP_MAX / 2) * 1 < 1/255 by far, and stays a normal float32: clamping rho there keeps
-# every alpha exact (such pairs are below 1/255 either way) and avoids denormals, which are
-# ~100x slower on x86. Transmittance past the stop is floored likewise (it is never used).
-_RHO_EXP_MAX = 150.0
-_T_FLOOR = 1e-30
-
-
-def _evaluate(ws: _Workspace, ent: _Entries, pix: _Pixels, near: float, t_start: Tensor,
-              alpha_min_below: float) -> dict[str, Tensor]:
-    """Alpha, depth, transmittance and weights of every pair of a block (all (n,L,P))."""
-    c = ent.col
-    n, length = ent.ids.shape
-    p = pix.dx.shape[0]
-    shape = (n, length, p)
-    x0c, y0c = ent.x0c, ent.y0c
-    # The four affine planes q_x, q_y, q_z, rho_2d in one matmul: per entry the coefficients of
-    # (1, dx, dy, 2(dx^2 + dy^2)); a broadcast per-entry multiply-add costs several times more.
-    zero = torch.zeros_like(x0c)
-    coef = torch.stack([
-        torch.stack([c["A00"] * x0c + c["A01"] * y0c, c["A00"], c["A01"], zero], -1),
-        torch.stack([c["A10"] * x0c + c["A11"] * y0c, c["A10"], c["A11"], zero], -1),
-        torch.stack([c["qzc"] + c["A20"] * x0c + c["A21"] * y0c, c["A20"], c["A21"], zero], -1),
-        torch.stack([2.0 * (x0c * x0c + y0c * y0c), 4.0 * x0c, 4.0 * y0c, torch.ones_like(x0c)], -1),
-    ]).view(4, n * length, 4)
-    planes = torch.matmul(coef, pix.planes, out=ws.get("planes", (4, n * length, p))).view(4, *shape)
-    u, v, rq, rho = planes.unbind(0)
-    rq.reciprocal_().clamp_(-_RQ_CLAMP, _RQ_CLAMP)
-    u.mul_(rq)
-    v.mul_(rq)
-    rho3 = torch.mul(u, u, out=ws.get("rho3", shape)).addcmul_(v, v).clamp_max_(PARALLEL_RATIO)
-    use3 = torch.le(rho3, rho, out=ws.get("use3", shape))
-    gauss = torch.minimum(rho3, rho, out=rho).clamp_max_(_RHO_EXP_MAX).mul_(-0.5).exp_()
-    alpha = torch.mul(gauss, c["opacity"][..., None], out=ws.get("alpha", shape)).clamp_max_(ALPHA_MAX)
-    zc = c["zc"][..., None]
-    z = torch.mul(rq, c["det"][..., None], out=ws.get("z", shape)).sub_(zc).mul_(use3).add_(zc)
-    alpha.mul_(torch.ge(z, near, out=ws.get("tmp", shape)))
-    F.threshold(alpha, alpha_min_below, 0.0, inplace=True)  # alpha >= 1/255, else 0
-    z.clamp_min_(near)  # changes only pairs that do not contribute; keeps 1/z finite
-    f = torch.neg(alpha, out=ws.get("f", shape)).add_(1.0)
-    t_incl = torch.cumprod(f, 1, out=ws.get("t_incl", shape)).mul_(t_start[:, None, :])
-    keep = torch.ge(t_incl, T_STOP, out=ws.get("keep", shape))
-    t_incl.clamp_min_(_T_FLOOR)  # only pairs past the stop change (they are not kept)
-    w = torch.div(alpha, f, out=ws.get("w", shape)).mul_(t_incl).mul_(keep)  # alpha * T_excl * keep
-    return {"u": u, "v": v, "rq": rq, "rho3": rho3, "use3": use3, "gauss": gauss, "alpha": alpha,
-            "z": z, "f": f, "t_incl": t_incl, "keep": keep, "w": w}
 
 
 def _last_nonzero(mask: Tensor, iota: Tensor) -> Tensor:
@@ -255,10 +131,10 @@ class _ForwardContext:
         self.near, self.block, self.pool, self.ws_size = near, block, pool, ws_size
         self.chunk = max(1, ws_size // (block * bins.tile * bins.tile))
         dtype, device = geo.dtype, geo.device
-        self.pix = _Pixels(bins.tile, dtype, device)
+        self.pix = Pixels(bins.tile, dtype, device)
         self.counts = bins.counts[tiles]
         self.iota = torch.arange(1, block + 1, dtype=dtype, device=device)[None, :, None]
-        self.a_below = _threshold_below(ALPHA_MIN, dtype)
+        self.a_below = threshold_below(ALPHA_MIN, dtype)
         self.scale = far / (far - near)
         self.tiny = torch.finfo(dtype).tiny
 
@@ -266,7 +142,7 @@ class _ForwardContext:
         res, geo, block = self.res, self.geo, self.block
         dtype, device = geo.dtype, geo.device
         p = self.pix.dx.shape[0]
-        ws = self.pool.local("forward_ws", lambda: _Workspace(self.ws_size, dtype, device))
+        ws = self.pool.local("forward_ws", lambda: Workspace(self.ws_size, dtype, device))
         pos = torch.arange(c0, min(self.tiles.shape[0], c0 + self.chunk), device=device)
         st = {name: getattr(res, name).index_select(0, pos) for name in _STATE}
         t_run = torch.ones(pos.shape[0], p, dtype=dtype, device=device)
@@ -274,9 +150,9 @@ class _ForwardContext:
         n_pairs = 0
         start = 0
         while pos.numel() > 0:
-            ent = _Entries(self.bins, self.tiles[pos], start, block, geo)
+            ent = Entries(self.bins, self.tiles[pos], start, block, geo)
             t_start = t_run
-            pr = _evaluate(ws, ent, self.pix, self.near, t_start, self.a_below)
+            pr = evaluate(ws, ent, self.pix, self.near, t_start, self.a_below)
             n_pairs += pr["w"].numel()
             blocks.append((pos, start, t_start))
             vals_e = self.vals.index_select(0, ent.ids.view(-1)).view(*ent.ids.shape, -1)
@@ -295,7 +171,7 @@ class _ForwardContext:
 
 
 def _accumulate(st: dict[str, Tensor], pr: dict[str, Tensor], vals_e: Tensor, t_start: Tensor,
-                start: int, ws: _Workspace, iota: Tensor, near: float, scale: float,
+                start: int, ws: Workspace, iota: Tensor, near: float, scale: float,
                 tiny: float) -> Tensor:
     """Add one block to the per-pixel state ``st`` (in place); returns T for the next block."""
     w, z, alpha, t_incl = pr["w"], pr["z"], pr["alpha"], pr["t_incl"]
@@ -362,10 +238,10 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
     }
     carry = (res.t_final * background_coef if background_coef is not None
              else torch.zeros_like(res.alpha))
-    pix = _Pixels(bins.tile, dtype, device)
+    pix = Pixels(bins.tile, dtype, device)
     p = pix.dx.shape[0]
     largest = max((b[0].shape[0] for b in schedule.blocks), default=1)
-    a_below = _threshold_below(ALPHA_MIN, dtype)
+    a_below = threshold_below(ALPHA_MIN, dtype)
     any_median = bool((grads["median"] != 0).any())
     pool = workers or ChunkWorkers(device, 1)
 
@@ -377,15 +253,15 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
         return torch.zeros(geo.shape[0], n_cols, dtype=dtype, device=device)
 
     def run_chunk(blocks: list[Block]) -> None:
-        ws = pool.local("backward_ws", lambda: _Workspace(largest * block * p, dtype, device))
+        ws = pool.local("backward_ws", lambda: Workspace(largest * block * p, dtype, device))
         grad = pool.local("grads", accumulator)
         for pos, start, t_start in reversed(blocks):
             _backward_block(pos, start, t_start, ws, grad)
 
-    def _backward_block(pos: Tensor, start: int, t_start: Tensor, ws: _Workspace,
+    def _backward_block(pos: Tensor, start: int, t_start: Tensor, ws: Workspace,
                         grad: Tensor) -> None:
-        ent = _Entries(bins, schedule.tiles[pos], start, block, geo)
-        pr = _evaluate(ws, ent, pix, near, t_start, a_below)
+        ent = Entries(bins, schedule.tiles[pos], start, block, geo)
+        pr = evaluate(ws, ent, pix, near, t_start, a_below)
         px = {name: value.index_select(0, pos) for name, value in per_pixel.items()}
         shape = pr["w"].shape
         w, z, alpha, f, rq, use3 = pr["w"], pr["z"], pr["alpha"], pr["f"], pr["rq"], pr["use3"]
@@ -477,7 +353,7 @@ def _median_backward(geo: Tensor, bins: TileBins, schedule: Schedule, median_pos
          + torch.div(pix, t, rounding_mode="floor")).to(dtype) - c[:, 9]
     qx = c[:, 0] * x + c[:, 1] * y
     qy = c[:, 2] * x + c[:, 3] * y
-    rq = torch.reciprocal(c[:, 6] + c[:, 4] * x + c[:, 5] * y).clamp_(-_RQ_CLAMP, _RQ_CLAMP)
+    rq = torch.reciprocal(c[:, 6] + c[:, 4] * x + c[:, 5] * y).clamp_(-RQ_CLAMP, RQ_CLAMP)
     rho3 = ((qx * rq) ** 2 + (qy * rq) ** 2).clamp_max(PARALLEL_RATIO)
     use3 = (rho3 <= 2.0 * (x * x + y * y)).to(dtype)
     dz = g_median[k, pix]

@@ -252,3 +252,36 @@ def test_same_code_runs_on_cuda() -> None:
     gpu = rasterize_torch(*gpu_scene.args(), **gpu_scene.kwargs())
     for key in OUTPUT_KEYS:
         assert rel_err(output(gpu, key), output(cpu, key)) < 1e-10, key
+
+
+def test_working_memory_is_set_by_the_budget_not_the_image(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The per-pair buffers (the workspaces) stay within memory_budget_mb at any image size;
+    a bigger image only means more chunks."""
+    from moomins.rasterizers import torch_pairs
+
+    peaks: list[int] = []
+    live: dict[int, object] = {}  # the workspaces of one pass (forward, or backward), all workers
+    original = torch_pairs.Workspace.get
+
+    def tracking_get(self, name, shape):
+        out = original(self, name, shape)
+        live[id(self)] = self
+        peaks.append(sum(b.numel() * b.element_size() for ws in live.values() for b in ws._buffers.values()))
+        return out
+
+    monkeypatch.setattr(torch_pairs.Workspace, "get", tracking_get)
+    budget_mb = 0.05  # below one 16-entry block of a 4x4 tile in float64 per worker: L shrinks
+    for size in (24, 96):
+        scene = scenes.mixed(3, n=60, width=size, height=size)
+        scene.scales = scene.scales * size / 14
+        leaves = _leaves(scene)
+        out = rasterize_torch(*scene.args(), **scene.kwargs(), memory_budget_mb=budget_mb)
+        assert max(peaks) <= budget_mb * 2**20, size
+        peaks.clear()
+        live.clear()
+        torch.autograd.grad(weighted_loss(out, loss_weights(scene)), list(leaves.values()))
+        assert max(peaks) <= budget_mb * 2**20, size
+        if size == 96:
+            assert out.meta["n_pairs"] * 8 * 20 > 20 * budget_mb * 2**20  # they would not have fit
+        peaks.clear()
+        live.clear()

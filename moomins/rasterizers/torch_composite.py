@@ -12,9 +12,9 @@ contributing pair and 1 otherwise, T_incl = T_start * cumprod(f) is non-increasi
 list (exactly so in floating point too), so "no pair with T (1 - alpha) < 1e-4 so far, this one
 included" is T_incl >= 1e-4, which holds on a prefix of the list. Pairs past it get weight 0;
 a pixel whose prefix ends inside a block is stopped (its running T becomes 0, later blocks keep
-nothing). The median pair is likewise found from a prefix count: T drops only at contributing
-pairs, so the last contributing pair with incoming T > 0.5 is the pair where T_incl first falls
-to <= 0.5, or, if T never does, the last contributing pair of the list.
+nothing). The median pair is likewise found from a count: T drops only at contributing pairs,
+so the last contributing pair with incoming T > 0.5 is the pair where T_incl first falls to
+<= 0.5, or, if T never does, the last contributing pair of the list.
 
 The pairs themselves are evaluated by ``torch_pairs.evaluate``.
 
@@ -78,18 +78,6 @@ class CompositeResult:
 _STATE = ("values", "alpha", "depth_sum", "ndc_mean", "ndc_m2", "median", "median_pos", "t_final")
 
 
-def _last_nonzero(mask: Tensor, iota: Tensor) -> Tensor:
-    """(n,P) index+1 of the last nonzero of ``mask`` (n,L,P) along L, 0 if none (in place)."""
-    x = mask.mul_(iota)
-    while x.shape[1] > 1:
-        half = x.shape[1] // 2
-        head = torch.maximum(x[:, :half], x[:, half:2 * half])
-        if x.shape[1] % 2:
-            head[:, :1] = torch.maximum(head[:, :1], x[:, -1:])
-        x = head
-    return x[:, 0]
-
-
 def composite_forward(geo: Tensor, vals: Tensor, bins: TileBins, near: float, far: float,
                       block: int, pairs_per_block: int,
                       workers: Optional[ChunkWorkers] = None) -> tuple[CompositeResult, Schedule]:
@@ -133,7 +121,6 @@ class _ForwardContext:
         dtype, device = geo.dtype, geo.device
         self.pix = Pixels(bins.tile, dtype, device)
         self.counts = bins.counts[tiles]
-        self.iota = torch.arange(1, block + 1, dtype=dtype, device=device)[None, :, None]
         self.a_below = threshold_below(ALPHA_MIN, dtype)
         self.scale = far / (far - near)
         self.tiny = torch.finfo(dtype).tiny
@@ -156,7 +143,7 @@ class _ForwardContext:
             n_pairs += pr["w"].numel()
             blocks.append((pos, start, t_start))
             vals_e = self.vals.index_select(0, ent.ids.view(-1)).view(*ent.ids.shape, -1)
-            t_run = _accumulate(st, pr, vals_e, t_start, start, ws, self.iota, self.near,
+            t_run = _accumulate(st, pr, vals_e, t_start, start, ws, self.near,
                                 self.scale, self.tiny)
             start += block
             alive = (self.counts.index_select(0, pos) > start) & (t_run > 0).any(1)
@@ -171,7 +158,7 @@ class _ForwardContext:
 
 
 def _accumulate(st: dict[str, Tensor], pr: dict[str, Tensor], vals_e: Tensor, t_start: Tensor,
-                start: int, ws: Workspace, iota: Tensor, near: float, scale: float,
+                start: int, ws: Workspace, near: float, scale: float,
                 tiny: float) -> Tensor:
     """Add one block to the per-pixel state ``st`` (in place); returns T for the next block."""
     w, z, alpha, t_incl = pr["w"], pr["z"], pr["alpha"], pr["t_incl"]
@@ -192,12 +179,13 @@ def _accumulate(st: dict[str, Tensor], pr: dict[str, Tensor], vals_e: Tensor, t_
     st["ndc_m2"] += blk_m2 + delta * delta * acc_a * share
     st["alpha"] = new_a
     # Median (see the module docstring): the crossing pair, else the last contributing pair.
-    above = torch.gt(t_incl, MEDIAN_T, out=tmp).sum(1)  # prefix length with T_incl > 0.5
-    crossing = (t_start > MEDIAN_T) & (above < length)
-    last = _last_nonzero(torch.gt(alpha, 0.0, out=tmp), iota) - 1  # -1: none in this block
-    idx = torch.where(crossing, above, last).to(torch.int64)
-    found = (crossing | ((t_start > MEDIAN_T) & (last >= 0)))
-    z_med = torch.gather(z, 1, idx.clamp_min(0)[:, None, :]).squeeze(1)
+    # T_incl falls strictly at each contributing pair (by a factor <= 1 - 1/255) and nowhere
+    # else, so that pair's index is the number of entries with T_incl above max(T_last, 0.5).
+    t_last = t_incl[:, -1]
+    level = torch.clamp_min(t_last, MEDIAN_T)
+    idx = torch.gt(t_incl, level[:, None, :], out=tmp).sum(1).to(torch.int64)
+    found = (t_start > MEDIAN_T) & (t_last < t_start)
+    z_med = torch.gather(z, 1, idx.clamp_max(length - 1)[:, None, :]).squeeze(1)
     st["median"] = torch.where(found, z_med, st["median"])
     st["median_pos"] = torch.where(found, idx + start, st["median_pos"])
     # Transmittance after the kept prefix, and the stop.

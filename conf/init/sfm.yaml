@@ -4,7 +4,7 @@
 # and model merging, best guesses (flagged) for the rest.
 name: sfm
 features:                 # moomins/init/features.py
-  target_size: 200.0      # object size (px) after upsampling the crop
+  target_size: 150.0      # object size (px) after upsampling the crop
   max_upsample: 6.0
   contrast: 0.015         # SIFT contrastThreshold (upsampled crops are smooth)
   edge: 10.0
@@ -15,12 +15,17 @@ features:                 # moomins/init/features.py
   context_object: 0.2     # half-width of the colour-layout grid, fraction of the object size
   context_radius: 0.0     # ... or at least this many keypoint sizes
   context_grid: 4         # 4x4 grid
+  tilt: 2.0               # affine-simulated views stretched by this factor (1.0: none) ...
+  tilt_angles: 4          # ... along this many directions, so that faces inclined by ~60 deg
+  tilt_max_keypoints: 250 #     match the same faces seen frontally in other instances
+  duplicate_px: 1.0       # keypoints of different views this close are one location
 matching:                 # moomins/init/matching.py
   ratio: 0.9
   mutual: true
   context_max: 10.0       # RMS chroma difference of the colour layouts (Lab units); null: off
   colour_max: null        # mean colour at the keypoint (Lab units); null: off
   min_matches: 8
+  duplicate_px: 1.0
 mapper:                   # moomins/init/colmap.py (each change documented there)
   min_model_size: 3
   init_min_num_inliers: 30

@@ -219,9 +219,10 @@ def _refine_boundary(mask: np.ndarray, lab: np.ndarray, background: np.ndarray) 
 
 
 # ---------------------------------------------------------------------- instances
-def _components(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
-    return count, labels, stats[:, cv2.CC_STAT_AREA]
+def _components(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """(count incl. background, labels, areas, centroids (x, y))."""
+    count, labels, stats, centroids = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    return count, labels, stats[:, cv2.CC_STAT_AREA], centroids
 
 
 def _solidity(component: np.ndarray) -> float:
@@ -265,7 +266,7 @@ def _hull(mask: np.ndarray) -> np.ndarray:
 
 
 def _largest(mask: np.ndarray) -> np.ndarray:
-    count, labels, areas = _components(mask)
+    count, labels, areas, _ = _components(mask)
     if count <= 2:
         return mask
     return labels == 1 + int(np.argmax(areas[1:]))
@@ -301,7 +302,7 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
         strong = weak & ~_shadow_like(image, background, options.shadow_angle, options.shadow_darkest)
     cores = _clean(strong, options.open_px * scale, options.close_px * scale)
 
-    count, labels, areas = _components(cores)
+    count, labels, areas, centroids = _components(cores)
     if count <= 1:
         raise SceneError("segmenter=classical found no object: nothing differs from the support "
                          f"by more than segmenter.threshold={options.threshold}; lower it or use "
@@ -313,7 +314,8 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
     pieces: list[tuple[tuple[slice, slice], np.ndarray]] = []
     for k in range(1, count):
         if areas[k] < options.min_pixels:
-            report["fragments"].append({"area": int(areas[k]), "centre": None, "stage": "core"})
+            report["fragments"].append({"area": int(areas[k]), "stage": "core",
+                                        "centre": [float(v) for v in centroids[k]]})
             continue
         box = _box(labels == k, pad)
         core = labels[box] == k
@@ -354,7 +356,7 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
         if area == 0:
             continue
         ys, xs = np.nonzero(full)
-        centre = (float(xs.mean()), float(ys.mean()))
+        centre = [float(xs.mean()), float(ys.mean())]
         if area < max(options.min_area * typical, options.min_pixels):
             report["fragments"].append({"area": area, "centre": centre, "stage": "instance"})
             continue

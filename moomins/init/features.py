@@ -29,9 +29,14 @@ class SiftOptions:
     contrast: SIFT contrastThreshold (OpenCV's default 0.04 is for sharp images; upsampled crops
     are smooth); edge: edgeThreshold; layers: nOctaveLayers; erode_px: margin to the silhouette
     in full-frame px; colour_radius: radius of the colour window in keypoint scales;
-    max_keypoints: per instance (strongest kept), 0 = all."""
+    max_keypoints: per instance (strongest kept), 0 = all; context_object / context_radius /
+    context_grid: the colour-layout descriptor (half-width as a fraction of the object size,
+    or at least that many keypoint sizes; G x G cells); tilt, tilt_angles,
+    tilt_max_keypoints: simulated views stretched by ``tilt`` along ``tilt_angles`` directions
+    (tilt 1: none), with at most that many keypoints each; duplicate_px: keypoints of
+    different views closer than this (full-frame px) are one location."""
 
-    target_size: float = 200.0
+    target_size: float = 150.0
     max_upsample: float = 6.0
     contrast: float = 0.015
     edge: float = 10.0
@@ -39,9 +44,9 @@ class SiftOptions:
     erode_px: float = 1.5
     colour_radius: float = 1.5
     max_keypoints: int = 2000
-    tilt: float = 1.0
-    tilt_angles: int = 6
-    tilt_max_keypoints: int = 300
+    tilt: float = 2.0
+    tilt_angles: int = 4
+    tilt_max_keypoints: int = 250
     duplicate_px: float = 1.0
     context_object: float = 0.2
     context_radius: float = 0.0

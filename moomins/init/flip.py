@@ -3,17 +3,17 @@
 An object 4-6 degrees wide is seen almost orthographically. Orthographic images of a rigid
 point set are explained equally well by the MIRRORED point set seen by cameras whose depth
 axis is flipped: with the mirror X' = 2c - X about the centroid c, camera j's pose becomes
-R'_j = -F R_j and t'_j = F t_j + 2 F R_j c + (0, 0, 2 z_j) (F = diag(1, 1, -1), z_j the
-centroid's depth in camera j); every point keeps its image position exactly under
-orthography and almost exactly under perspective. Only the perspective part of the image
+R'_j = -H_j R_j, with H_j the reflection of camera-frame depth along the ray to the object
+(I - 2 d d^T; diag(1, 1, -1) for an instance on the optical axis); every point keeps its image
+position exactly under (para)orthography and almost exactly under perspective. Only the perspective part of the image
 (about a pixel over the object here) tells them apart, and an incremental mapper may start
 in either.
 
 Two pieces of evidence decide, both used by :func:`resolve_model_flip`:
 
 1. **Visibility.** A camera observes the side of the object facing it. After the mirror,
-   every observed point lies on the FAR side (its depth 2 z_j - z is behind the centroid
-   where it was in front). With a point cloud that surrounds the centroid, the fraction of
+   every observed point lies on the FAR side (reflected along the ray, it is behind the
+   centroid where it was in front). With a point cloud that surrounds the centroid, the fraction of
    observations in front of the object's centre is well above 1/2 for the true model and
    well below for the mirror. This is decisive whenever the instances see the object from
    several sides, and independent of the (tiny) perspective.
@@ -35,9 +35,6 @@ import numpy as np
 from moomins.init.features import InstanceFeatures
 from moomins.init.model import SfMModel, bundle_adjust, reprojection_errors
 
-F = np.diag([1.0, 1.0, -1.0])
-
-
 def robust_centre(points: np.ndarray) -> np.ndarray:
     """The centre of the cloud: the midpoint of its 5-95 % extent per axis (a centroid
     would follow the densest face)."""
@@ -47,33 +44,46 @@ def robust_centre(points: np.ndarray) -> np.ndarray:
     return 0.5 * (lo + hi)
 
 
+def _ray_reflection(p_c: np.ndarray) -> np.ndarray:
+    """Householder reflection across the plane through the origin perpendicular to the ray
+    towards ``p_c``: the depth flip of paraperspective (an off-axis instance is seen along its
+    own ray, not along the optical axis)."""
+    d = p_c / max(np.linalg.norm(p_c), 1e-12)
+    return np.eye(3) - 2.0 * np.outer(d, d)
+
+
 def mirror_model(model: SfMModel, centre: np.ndarray | None = None) -> SfMModel:
-    """The depth-flipped twin of ``model`` (module docstring), same observations."""
+    """The depth-flipped twin of ``model``, same observations.
+
+    Points X' = 2c - X; camera j: camera-frame points reflected across the plane through the
+    centre's position p_j = R_j c + t_j perpendicular to its ray (H_j = I - 2 d d^T), which
+    gives R'_j = -H_j R_j (a rotation) and t'_j = 2 H_j R_j c + H_j t_j - H_j p_j + p_j."""
     c = robust_centre(model.points) if centre is None else centre
     out = model.copy()
     out.points = 2.0 * c - model.points
     for j in model.R:
         R, t = model.R[j], model.t[j]
-        z = (R @ c + t)[2]
-        out.R[j] = -F @ R
-        out.t[j] = F @ t + 2.0 * F @ R @ c + np.array([0.0, 0.0, 2.0 * z])
+        p = R @ c + t
+        Hj = _ray_reflection(p)
+        out.R[j] = -Hj @ R
+        out.t[j] = 2.0 * Hj @ R @ c + Hj @ t - Hj @ p + p
     out.source = model.source + " (mirrored)"
     return out
 
 
 def front_fraction(model: SfMModel, centre: np.ndarray | None = None) -> dict[int, float]:
     """Per instance: the fraction of its observed points nearer to its camera than the
-    object's centre (module docstring, evidence 1)."""
+    object's centre, along the ray to the centre (module docstring, evidence 1)."""
     c = robust_centre(model.points) if centre is None else centre
     out = {}
     for j in model.R:
         sel = model.obs_instance == j
         if not sel.any():
             continue
-        X = model.points[model.obs_point[sel]]
-        z = X @ model.R[j][2] + model.t[j][2]
-        zc = model.R[j][2] @ c + model.t[j][2]
-        out[j] = float((z < zc).mean())
+        cam = model.points[model.obs_point[sel]] @ model.R[j].T + model.t[j]
+        p = model.R[j] @ c + model.t[j]
+        d = p / max(np.linalg.norm(p), 1e-12)
+        out[j] = float(((cam - p) @ d < 0).mean())
     return out
 
 
@@ -129,13 +139,13 @@ def resolve_model_flip(model: SfMModel, K: np.ndarray, width: int, height: int,
 
 def flip_instance(R: np.ndarray, t: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The other pose of one instance that explains the same image of ``points`` (N, 3, the
-    object points it observes) almost as well: their camera-frame depths reflected about
-    their centroid, fitted by the closest rotation (exact for a planar patch, approximate
+    object points it observes) almost as well: their camera-frame positions reflected along
+    the ray across their centroid, fitted by the closest rotation (exact for a planar patch, approximate
     otherwise; a pose refinement follows). Returns (R', t')."""
     cam = points @ R.T + t
     centroid = cam.mean(axis=0)
-    target = cam.copy()
-    target[:, 2] = 2 * centroid[2] - cam[:, 2]
+    Hc = _ray_reflection(centroid)
+    target = (cam - centroid) @ Hc.T + centroid
     X = points - points.mean(axis=0)
     Y = target - target.mean(axis=0)
     U, _, Vt = np.linalg.svd(Y.T @ X)

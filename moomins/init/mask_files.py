@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-import cv2
 import numpy as np
 
 from moomins.datamodules.readers.images import read_label_image, read_mask
@@ -72,14 +71,18 @@ def decode_rle(rle: dict, height: int, width: int, where: str) -> np.ndarray:
 
 
 def _polygons(polygons: list, height: int, width: int, where: str) -> np.ndarray:
-    mask = np.zeros((height, width), np.uint8)
+    """Pixels whose centre lies inside any of the polygons (COCO: continuous coordinates,
+    the centre of pixel (u, v) at (u + 0.5, v + 0.5))."""
+    from skimage.draw import polygon as fill
+
+    mask = np.zeros((height, width), bool)
     for polygon in polygons:
         points = np.asarray(polygon, dtype=np.float64).reshape(-1, 2)
         if len(points) < 3:
             raise SceneError(f"{where}: a polygon needs at least 3 points")
-        # COCO polygons are in continuous coordinates with pixel centres at +0.5.
-        cv2.fillPoly(mask, [np.round((points - 0.5) * 16).astype(np.int32)], 1, shift=4)
-    return mask > 0
+        rows, cols = fill(points[:, 1] - 0.5, points[:, 0] - 0.5, shape=(height, width))
+        mask[rows, cols] = True
+    return mask
 
 
 def read_coco(path: Path, height: int, width: int, image_id: int | None = None) -> tuple[np.ndarray, np.ndarray, list[str]]:

@@ -69,7 +69,7 @@ class PointIndex:
         ) if len(model.obs_point) else np.zeros((0, 128), np.float32)
         contexts = [_context_vectors(features[j]) for j in range(len(features))]
         self.context = None
-        if len(model.obs_point) and all(c is not None for c in contexts if c is not None):
+        if len(model.obs_point) and all(contexts[j] is not None for j in np.unique(model.obs_instance)):
             self.context = np.concatenate(
                 [contexts[j][k][None] for j, k in zip(model.obs_instance, model.obs_keypoint)])
 

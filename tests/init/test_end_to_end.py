@@ -1,0 +1,49 @@
+"""A bare photo folder (image + camera, no masks) runs end to end: segmenter=classical, init=sfm,
+a few training steps."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from moomins.datamodules.readers import load_scene
+from moomins.init.segmentation import segment
+from tests.conftest import compose_config
+
+
+def _bare_folder(scene_dir: Path, die_scene, out: Path) -> Path:
+    out.mkdir()
+    shutil.copy(scene_dir / "rgb" / "000000.png", out / "image.png")
+    (out / "camera.json").write_text(json.dumps({"K": die_scene.K.tolist(), "units": "mm"}))
+    return out
+
+
+def test_a_bare_image_folder_runs_end_to_end_with_the_classical_segmenter(die_scene_dir, die_scene,
+                                                                          tmp_path: Path) -> None:
+    from moomins.pipeline import train_scene
+
+    folder = _bare_folder(die_scene_dir, die_scene, tmp_path / "photo")
+    cfg = compose_config([
+        "data=folder", f"data.dir={folder}", "segmenter=classical", "init=sfm", "rasterizer=torch",
+        "trainer.max_steps=3", "trainer.enable_progress_bar=false", "model.surfels.count=200",
+        "callbacks.mesh_eval.enabled=false", "callbacks.image_logging.enabled=false",
+        "callbacks.adc.mode=off", "callbacks.instance_removal.enabled=false",
+        "init.features.tilt=1.0",  # the cheap variant: this test is about the wiring
+    ])
+    scene = load_scene(cfg.data)
+    assert not scene.has_masks and scene.J == 0
+    scene, report = segment(scene, cfg.segmenter)
+    assert report["name"] == "classical" and abs(scene.J - die_scene.J) <= 1
+
+    summary = train_scene(cfg, scene, tmp_path / "run")
+    run = tmp_path / "run"
+    poses = json.loads((run / "poses.json").read_text())
+    metrics = json.loads((run / "metrics.json").read_text())
+    entries = poses if isinstance(poses, list) else poses.get("instances", poses)
+    assert len(entries) == scene.J
+    assert metrics["units"] == "sfm" and metrics["steps"] >= 3
+    assert np.isfinite([v for e in entries for v in e["cam_t_m2c"]]).all()
+    assert summary is not None

@@ -231,6 +231,9 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
     largest = max((b[0].shape[0] for b in schedule.blocks), default=1)
     a_below = threshold_below(ALPHA_MIN, dtype)
     any_median = bool((grads["median"] != 0).any())
+    # Terms whose upstream gradient is zero everywhere are skipped (e.g. no distortion loss yet).
+    uses_depth = bool((grads["depth"] != 0).any())
+    uses_distortion = bool((g_dist != 0).any())
     pool = workers or ChunkWorkers(device, 1)
 
     n_cols = N_GEO + vals.shape[1]
@@ -256,11 +259,14 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
         vals_e = vals.index_select(0, ent.ids.view(-1)).view(*ent.ids.shape, -1)
         gfn = px["g_vals"]
         g = torch.bmm(vals_e, gfn.transpose(1, 2), out=ws.get("g", shape))
-        g.add_(px["g_const"][:, None, :]).addcmul_(z, px["g_zlin"][:, None, :])
-        m_dev = torch.reciprocal(z, out=ws.get("m", shape)).mul_(-scale * near).add_(scale)
-        m_dev.sub_(px["mean"][:, None, :])
-        tmp = torch.mul(m_dev, m_dev, out=ws.get("tmp", shape))
-        g.addcmul_(tmp, px["g_sq"][:, None, :])
+        g.add_(px["g_const"][:, None, :])
+        if uses_depth:
+            g.addcmul_(z, px["g_zlin"][:, None, :])
+        tmp = ws.get("tmp", shape)
+        if uses_distortion:
+            m_dev = torch.reciprocal(z, out=ws.get("m", shape)).mul_(-scale * near).add_(scale)
+            m_dev.sub_(px["mean"][:, None, :])
+            g.addcmul_(torch.mul(m_dev, m_dev, out=tmp), px["g_sq"][:, None, :])
         # Suffix sums S_k, back to front through the blocks.
         suffix = torch.cumsum(torch.mul(w, g, out=tmp), 1, out=ws.get("suffix", shape))
         carry_blk = carry.index_select(0, pos)
@@ -270,8 +276,13 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
         # dL/dalpha for kept, contributing, unclamped pairs (alpha = o G there).
         mask = torch.gt(w, 0.0, out=ws.get("keep", shape)).mul_(torch.lt(alpha, ALPHA_MAX, out=tmp))
         d_alpha = g.mul_(pr["t_incl"]).sub_(suffix).div_(f).mul_(mask)  # (T_excl g - S) / ... see below
-        # Direct depth terms: expected depth, distortion through m, median.
-        dz = m_dev.mul_(px["g_dm"][:, None, :]).div_(z).div_(z).add_(px["g_zlin"][:, None, :]).mul_(w)
+        # Direct depth terms: expected depth and distortion through m (the median: see below).
+        if uses_distortion:
+            dz = m_dev.mul_(px["g_dm"][:, None, :]).div_(z).div_(z).add_(px["g_zlin"][:, None, :]).mul_(w)
+        elif uses_depth:
+            dz = torch.mul(w, px["g_zlin"][:, None, :], out=ws.get("m", shape))
+        else:
+            dz = ws.get("m", shape).zero_()
         stack = ws.get("stack", (7,) + tuple(shape))
         d_rho = torch.mul(alpha, d_alpha, out=ws.get("u_grad", shape)).mul_(-0.5)
         d_rho3 = torch.mul(d_rho, use3, out=stack[3])

@@ -86,6 +86,27 @@ def test_gradients_match_dense_reference(family: str) -> None:
     assert float(ref_grads[0].abs().max()) > 0  # the check is not vacuous
 
 
+@pytest.mark.parametrize("key", OUTPUT_KEYS)
+def test_gradient_of_each_output_alone(key: str) -> None:
+    """One output in the loss at a time (the backward skips terms whose gradient is zero)."""
+    scene = scenes.mixed(4)
+    weights = {key: loss_weights(scene)[key]}
+    leaves = _leaves(scene)
+    out = rasterize_torch(*scene.args(), **scene.kwargs())
+    grads = torch.autograd.grad(weighted_loss(out, weights), list(leaves.values()) + [out.means2d])
+    shift = torch.zeros(scene.n, 2, dtype=torch.float64, requires_grad=True)
+    ref = dense_rasterize(*scene.args(), **scene.kwargs(), means2d_shift=shift)
+    ref_grads = torch.autograd.grad(weighted_loss(ref, weights), list(leaves.values()) + [shift],
+                                    allow_unused=True)
+    ref_grads = [torch.zeros_like(g) if r is None else r for g, r in zip(grads, ref_grads)]
+    # Some inputs have an exactly zero true gradient (the median depth ignores the scales):
+    # errors are bounded relative to the loss's overall gradient scale.
+    scale = max(float(r.abs().max()) for r in ref_grads)
+    assert scale > 0
+    for name, g, r in zip(list(leaves) + ["means2d"], grads, ref_grads):
+        assert float((g - r).abs().max()) <= TOL * max(float(r.abs().max()), 1e-6 * scale), (key, name)
+
+
 @pytest.mark.parametrize("family", ["overlapping", "edge_on", "mixed", "one_tile_stop"])
 def test_gradients_match_finite_differences(family: str) -> None:
     """Central differences in float64 along a random direction per input."""

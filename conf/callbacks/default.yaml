@@ -37,6 +37,8 @@ mesh_eval:
   enabled: true
   stages: [init, final]    # mesh_init.ply, mesh.ply
   icp: true                # refine the pose alignment by similarity ICP before d_c
+  icp_scale_range: [0.5, 2.0]  # reject an ICP whose scale leaves this range (x the start's)
+  opaque_init: true        # "init" mesh of the surfels made opaque (they start at opacity 0.1)
   mesh:                    # moomins/eval/mesh.py::MeshOptions; lengths relative to the object radius
     n_views: 64
     resolution: 256

@@ -44,7 +44,9 @@ def build_callbacks(cfg: DictConfig, scene: MultiInstanceScene, init: Any, out_d
         gt_mesh = (reference if reference is not None else scene).mesh
         mesh_evaluator = MeshEvaluator(out_dir, gt_mesh=gt_mesh, options=mesh_options(mesh_cfg.get("mesh")),
                                        stages=tuple(mesh_cfg.get("stages", ("init", "final"))),
-                                       icp=bool(mesh_cfg.get("icp", True)))
+                                       icp=bool(mesh_cfg.get("icp", True)),
+                                       opaque_init=bool(mesh_cfg.get("opaque_init", True)),
+                                       icp_scale_range=tuple(mesh_cfg.get("icp_scale_range", (0.5, 2.0))))
     evaluator = PoseEvaluator(scene, reference)
     callbacks: list[L.Callback] = [
         EvaluationCallback(evaluator, every_n_steps=int(evaluation_cfg.get("every_n_steps", 0)),

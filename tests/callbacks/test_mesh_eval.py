@@ -57,3 +57,33 @@ def test_without_gt_mesh_only_the_mesh_is_made(tmp_path: Path) -> None:
     out = MeshEvaluator(tmp_path, options=MeshOptions(n_views=60, resolution=32, voxels_per_radius=15))(
         _System(), "init", None)
     assert out["chamfer"] is None and out["mesh_faces"] > 0 and (tmp_path / "mesh_init.ply").is_file()
+
+
+def test_init_mesh_is_of_the_surfels_made_opaque(tmp_path: Path) -> None:
+    system = _System()
+    with torch.no_grad():
+        system.surfels.params["opacity_logits"].fill_(float(torch.logit(torch.tensor(0.02))))  # nearly transparent
+    options = MeshOptions(n_views=60, resolution=32, voxels_per_radius=15)
+    evaluator = MeshEvaluator(tmp_path, options=options)
+    assert evaluator(system, "init", None)["mesh_faces"] > 0
+    assert evaluator(system, "final", None)["mesh_faces"] == 0  # nothing reaches alpha 0.5
+    assert MeshEvaluator(tmp_path, options=options, opaque_init=False)(system, "init", None)["mesh_faces"] == 0
+
+
+def test_a_runaway_icp_scale_falls_back_to_the_pose_alignment(tmp_path: Path, monkeypatch) -> None:  # noqa: ANN001
+    import moomins.eval.chamfer as chamfer_module
+
+    calls = []
+
+    def fake(mesh, gt, init_sim3=None, icp=True, **kwargs):  # noqa: ANN001, ANN202
+        calls.append(icp)
+        scale = 1e-9 if icp else float(init_sim3[0])  # ICP "collapses" the estimate
+        return chamfer_module.ChamferResult(0.0 if icp else 1.0, 0.0, 0.0, (scale, np.eye(3), np.zeros(3)),
+                                            5, 0.0, True)
+
+    monkeypatch.setattr(chamfer_module, "chamfer_distance", fake)
+    gt, alignment = _gt_and_alignment()
+    evaluator = MeshEvaluator(tmp_path, gt_mesh=gt, options=MeshOptions(n_views=60, resolution=32,
+                                                                        voxels_per_radius=15))
+    out = evaluator(_System(), "final", alignment)
+    assert calls == [True, False] and out["chamfer"] == 1.0

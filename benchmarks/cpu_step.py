@@ -6,9 +6,10 @@ grid of poses filling the image, features of width D.
     python benchmarks/cpu_step.py --backends cpu,torch  # with the torch backend in the same run
     python benchmarks/cpu_step.py --scenes 40x2000@320x240 --threads 1,2 --repeats 7
 
-Prints a Markdown table: median milliseconds of the projection (torch), the compositing forward,
-the compositing backward and the total, plus the pixel-surfel pairs evaluated per frame.
-Never part of the test pass.
+Prints a Markdown table per scene and backend: median wall milliseconds of forward + backward
+(loss = sum of every output), the process CPU milliseconds per step (all threads; less distorted
+than wall time on a shared machine), and the pixel-surfel pairs the backend evaluated per frame.
+The load average is printed before and after. Never part of the test pass.
 """
 
 from __future__ import annotations
@@ -88,14 +89,15 @@ def _matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
     return q / q.norm(dim=-1, keepdim=True)
 
 
-def time_step(rasterize, scene: dict, repeats: int) -> tuple[float, int]:
-    """Median seconds of forward + backward (loss = weighted sum of every output) and n_pairs."""
+def time_step(rasterize, scene: dict, repeats: int) -> tuple[float, float, int]:
+    """Median wall seconds and CPU seconds of forward + backward (loss = sum of every output), and
+    n_pairs. The first call (compilation, warm-up) is not timed."""
     leaves = {k: scene[k].clone().requires_grad_(True) for k in ("means", "quats", "scales", "opacities", "features")}
-    samples, pairs = [], 0
+    samples, cpu, pairs = [], [], 0
     for _ in range(repeats + 1):
         for t in leaves.values():
             t.grad = None
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         out = rasterize(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"], leaves["features"],
                         scene["K"], scene["width"], scene["height"], background=scene["background"],
                         near=scene["near"], far=scene["far"])
@@ -103,8 +105,9 @@ def time_step(rasterize, scene: dict, repeats: int) -> tuple[float, int]:
                 + out.median_depth.sum() + out.distortion.sum())
         loss.backward()
         samples.append(time.perf_counter() - start)
+        cpu.append(time.process_time() - cpu_start)
         pairs = int(out.meta.get("n_pairs", 0))
-    return statistics.median(samples[1:]), pairs
+    return statistics.median(samples[1:]), statistics.median(cpu[1:]), pairs
 
 
 def main() -> None:
@@ -114,10 +117,12 @@ def main() -> None:
     parser.add_argument("--threads", default=str(min(2, os.cpu_count() or 1)))
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--channels", type=int, default=3)
+    parser.add_argument("--slow-scenes", default="40x2000@320x240",
+                        help="scenes on which slow backends (torch) run; the others run only the rest")
     args = parser.parse_args()
     print(f"load average at start: {os.getloadavg()[0]:.2f}")
-    print("| scene | backend | threads | pairs/frame | fwd+bwd ms |")
-    print("| --- | --- | --- | --- | --- |")
+    print("| scene | backend | threads | pairs/frame | fwd+bwd ms (wall) | CPU ms/step |")
+    print("| --- | --- | --- | --- | --- | --- |")
     for spec in args.scenes.split(","):
         counts, size = spec.split("@")
         J, N = map(int, counts.split("x"))
@@ -126,9 +131,12 @@ def main() -> None:
         for threads in map(int, args.threads.split(",")):
             torch.set_num_threads(threads)
             for name in args.backends.split(","):
-                seconds, pairs = time_step(RASTERIZERS.get(name), scene, 1 if name == "torch" else args.repeats)
-                print(f"| {J}x{N} @ {W}x{H} | {name} | {threads} | {pairs / 1e6:.1f} M | {seconds * 1e3:.1f} |",
-                      flush=True)
+                slow = name == "torch"
+                if slow and spec not in args.slow_scenes.split(","):
+                    continue
+                seconds, cpu_seconds, pairs = time_step(RASTERIZERS.get(name), scene, 1 if slow else args.repeats)
+                print(f"| {J}x{N} @ {W}x{H} | {name} | {threads} | {pairs / 1e6:.1f} M | {seconds * 1e3:.1f} "
+                      f"| {cpu_seconds * 1e3:.1f} |", flush=True)
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
 
 

@@ -22,12 +22,12 @@ from moomins.rasterizers.projection import ndc_depth, project_surfels
 def dense_slice(
     means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor, features: Tensor, K: Tensor,
     width: int, height: int, background: Optional[Tensor], near: float, far: float,
-    pixels: Tensor, loss_of: Callable[[dict[str, Tensor], Tensor], Tensor],
+    pixels: Tensor, loss_of: Callable[[dict[str, Tensor], Tensor], tuple[list, list]],
     pairs_per_chunk: int = 1 << 20,
 ) -> dict[str, float]:
     """Forward and backward over the pixel indices ``pixels`` (flat, y * W + x).
 
-    ``loss_of(outputs, pixel_ids)`` maps the chunk's outputs ((P, .) each) to its loss share.
+    ``loss_of(outputs, pixel_ids)`` gives the chunk's (outputs, their gradients) for backward.
     Returns {"forward_s", "backward_s", "pairs"}; gradients accumulate in the leaves' ``.grad``.
     """
     import time
@@ -51,10 +51,10 @@ def dense_slice(
         ids = pixels[start:start + chunk]
         t0 = time.perf_counter()
         out = _composite(ids, width, ray, centre, opac, vals, n_feat, background, near, far)
-        loss = loss_of(out, ids)
+        tensors, grads = loss_of(out, ids)
         sync()
         t1 = time.perf_counter()
-        loss.backward(retain_graph=True)
+        torch.autograd.backward(tensors, grads, retain_graph=True)
         sync()
         forward += t1 - t0
         backward += time.perf_counter() - t1

@@ -5,8 +5,9 @@
 
 Scenes are J instances x N surfels at W x H (``benchmarks/scenes.py``: surfels tangent to a sphere
 of 36-70 px in the image, scale ~ nearest-neighbour spacing, instances on a grid). Every backend
-gets the same scene and the same loss (a fixed random weighting of every output), warm-up once,
-then ``--repeats`` timed runs; the table shows medians. "pairs" is what the backend reports as
+gets the same scene and the same loss (a fixed random weighting of every output, passed as the
+outputs' gradients so no loss op is timed), warm-up once, then ``--repeats`` timed runs; the
+table shows medians. "pairs" is what the backend reports as
 evaluated (``meta["n_pairs"]``; for the dense baseline H W M). The dense baseline runs on a slice
 of ``--dense-pixels`` pixels and is scaled linearly to the image (its cost is the same for every
 pixel). Peak memory is the rise of the process's peak RSS over the run (CPU; reset through
@@ -138,18 +139,20 @@ def time_backend(fn: Callable, scene: BenchScene, repeats: int, device: str) -> 
             out = fn(*scene.args(), **scene.kwargs())
             _sync(device)
             t1 = time.perf_counter()
-            loss = sum((getattr(out, k) * w).sum() for k, w in weights.items())
-            loss.backward()
+            # The loss sum_k <output_k, weight_k> without its own ops: the weights are the
+            # outputs' gradients, so "bwd" times the rasterizer's backward only.
+            torch.autograd.backward([getattr(out, k) for k in weights], list(weights.values()))
             _sync(device)
             t2 = time.perf_counter()
         if i:
             runs.append({"fwd": t1 - t0, "bwd": t2 - t1, "total": t2 - t0, "peak": mem.peak})
         pairs = float(out.meta.get("n_pairs", float("nan")))
-        del out, loss
+        del out
     return _summary(runs, pairs)
 
 
-def time_dense(scene: BenchScene, repeats: int, device: str, slice_pixels: int) -> dict[str, float]:
+def time_dense(scene: BenchScene, repeats: int, device: str, slice_pixels: int,
+               threads: Optional[int] = None) -> dict[str, float]:
     weights = _weights(scene)
     flat = {k: w.reshape(scene.width * scene.height, -1) for k, w in weights.items()}
     leaves = _leaves(scene)
@@ -159,10 +162,13 @@ def time_dense(scene: BenchScene, repeats: int, device: str, slice_pixels: int) 
     pixels = torch.arange(0, n_px, step, device=scene.means.device)[:slice_pixels]
     scale = n_px / pixels.shape[0]
 
-    def loss_of(out: dict[str, torch.Tensor], ids: torch.Tensor) -> torch.Tensor:
-        return sum((out[k] * flat[k][ids]).sum() for k in OUTPUTS)
+    def loss_of(out: dict[str, torch.Tensor], ids: torch.Tensor) -> tuple[list, list]:
+        return [out[k] for k in OUTPUTS], [flat[k][ids] for k in OUTPUTS]
 
     runs = []
+    saved_threads = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(threads)
     for i in range(repeats + 1):
         for leaf in leaves:
             leaf.grad = None
@@ -171,6 +177,7 @@ def time_dense(scene: BenchScene, repeats: int, device: str, slice_pixels: int) 
         if i:
             runs.append({"fwd": r["forward_s"] * scale, "bwd": r["backward_s"] * scale,
                          "total": (r["forward_s"] + r["backward_s"]) * scale, "peak": mem.peak})
+    torch.set_num_threads(saved_threads)
     return _summary(runs, r["pairs"] * scale)
 
 
@@ -218,8 +225,9 @@ def run_table(scenes: list[tuple], backends: dict[str, Callable], use_dense: boo
         dense = None
         if use_dense:
             dense = time_dense(instance_scene(j, n, w, h, diameter_px=diameter).to(args.device),
-                               args.repeats, args.device, args.dense_pixels)
-            sliced = f"timed on {min(args.dense_pixels, w * h)} of {w * h} px, scaled x{w * h / min(args.dense_pixels, w * h):.0f}"
+                               args.repeats, args.device, args.dense_pixels, args.dense_threads)
+            sliced = (f"timed on {min(args.dense_pixels, w * h)} of {w * h} px, scaled "
+                      f"x{w * h / min(args.dense_pixels, w * h):.0f}, {args.dense_threads or args.threads} thread(s)")
             print(_row(label, "dense", dense, None, sliced), flush=True)
             results.append({"scene": label, "backend": "dense", **dense})
         for name, fn in backends.items():
@@ -237,6 +245,9 @@ def main(argv: Optional[list[str]] = None) -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     parser.add_argument("--dense-pixels", type=int, default=256, help="pixels the dense baseline is timed on")
+    parser.add_argument("--dense-threads", type=int, default=None,
+                        help="intra-op threads of the dense baseline (default: --threads); 1 is its "
+                             "best setting on a loaded machine, so the speed-up is then conservative")
     parser.add_argument("--scaling", action="store_true", help="also the linearity tables (J, pixels)")
     parser.add_argument("--only-scaling", action="store_true")
     parser.add_argument("--diameter", type=float, default=None, help="instance diameter in px (default: fit the grid, <= 70)")

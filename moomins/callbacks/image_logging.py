@@ -127,8 +127,9 @@ class ImageLogging(L.Callback):
         writer = self._writer(system)
         mesh = getattr(self.mesh_source, "meshes", {}).get("final") if self.mesh_source is not None else None
         if writer is not None and self.log_mesh and mesh is not None and len(mesh.faces) > 0:
-            writer.add_mesh("mesh/final", vertices=torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32)[None],
-                            faces=torch.as_tensor(np.asarray(mesh.faces), dtype=torch.int32)[None], global_step=step)
+            vertices = torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32)[None]
+            faces = torch.as_tensor(np.asarray(mesh.faces), dtype=torch.int32)[None]
+            writer.add_mesh("mesh/final", vertices=vertices, faces=faces, global_step=step)
 
 
 class MooMInsProgressBar(TQDMProgressBar):

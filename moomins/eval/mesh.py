@@ -87,7 +87,8 @@ def look_at(eye: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return R, -R @ eye
 
 
-def virtual_cameras(centre: np.ndarray, radius_b: float, options: MeshOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def virtual_cameras(centre: np.ndarray, radius_b: float,
+                    options: MeshOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(K (3,3), R (V,3,3), t (V,3)) of the virtual views (see the module docstring)."""
     distance = options.distance_factor * radius_b
     half_angle = math.asin(min(radius_b / distance, 0.999))

@@ -65,14 +65,17 @@ def rasterize_torch(
     tile: int = DEFAULT_TILE,
     block: int = DEFAULT_BLOCK,
     memory_budget_mb: float = DEFAULT_MEMORY_BUDGET_MB,
+    workers: Optional[int] = None,
 ) -> RasterOutput:
     """Rasterise camera-frame surfels (the contract of ``base.py``).
 
     Extra keyword-only knobs: ``tile`` (tile side in pixels), ``block`` (list entries per step),
-    ``memory_budget_mb`` (bound on the per-pair working memory of one step, forward or backward).
+    ``memory_budget_mb`` (bound on the per-pair working memory in flight, forward or backward),
+    ``workers`` (CPU threads for chunks of tiles; default ``torch.get_num_threads()``).
     """
     check_inputs(means, quats, scales, opacities, features, K, width, height, background, near, far)
     width, height = int(width), int(height)
+    n_workers = workers
     dtype = means.dtype
     itemsize = torch.finfo(dtype).bits // 8
     bg = background.to(dtype) if background is not None else None
@@ -80,7 +83,7 @@ def rasterize_torch(
     # The projection's autograd backward runs between these gates with one intra-op thread.
     gate = IntraOpGate(means.device)
     means, quats, scales, opacities, features = gate.inputs(means, quats, scales, opacities, features)
-    with ChunkWorkers(means.device) as workers:
+    with ChunkWorkers(means.device, n_workers) as workers:
         proj = project_surfels(means, quats, scales, opacities, K, width, height, near, far)
         gate.watch(proj.means2d)
         geo = _geo_params(proj)
@@ -93,7 +96,7 @@ def rasterize_torch(
         pairs_per_block = max(1, int(per_worker * 2**20 / (_TEMPORARIES_PER_PAIR * itemsize)))
         # A block is at least one tile; below that, the list step shrinks to fit the budget.
         block = max(1, min(block, pairs_per_block // (tile * tile)))
-        setup = (width, height, near, far, block, pairs_per_block, features.shape[1])
+        setup = (width, height, near, far, block, pairs_per_block, features.shape[1], workers.workers)
         outs = _Composite.apply(geo, vals, bg, bins, setup, meta, workers)
     feat, alpha, normal, depth, median, distortion = outs
     return RasterOutput(
@@ -137,7 +140,7 @@ class _Composite(torch.autograd.Function):
     @staticmethod
     def forward(ctx: Any, geo: Tensor, vals: Tensor, background: Optional[Tensor], bins: TileBins,
                 setup: tuple, meta: dict, workers: ChunkWorkers) -> tuple[Tensor, ...]:
-        width, height, near, far, block, pairs_per_block, n_feat = setup
+        width, height, near, far, block, pairs_per_block, n_feat, _ = setup
         res, schedule = composite_forward(geo, vals, bins, near, far, block, pairs_per_block, workers)
         meta["n_pairs"] = res.n_pairs
         ctx.save_for_backward(geo, vals, background)
@@ -161,9 +164,9 @@ class _Composite(torch.autograd.Function):
     def backward(ctx: Any, g_feat: Tensor, g_alpha: Tensor, g_normal: Tensor, g_depth: Tensor,
                  g_median: Tensor, g_dist: Tensor) -> tuple[Optional[Tensor], ...]:
         geo, vals, background = ctx.saved_tensors
-        with ChunkWorkers(geo.device) as workers:
-            bins, res, schedule, setup = ctx.state
-            width, height, near, far, block, _, n_feat = setup
+        bins, res, schedule, setup = ctx.state
+        width, height, near, far, block, _, n_feat, n_workers = setup
+        with ChunkWorkers(geo.device, n_workers) as workers:
 
             def tiles(img: Optional[Tensor], channels: int) -> Tensor:
                 if img is None:

@@ -216,9 +216,11 @@ def test_transmittance_stop_closed_form() -> None:
     {"tile": 2, "block": 3, "memory_budget_mb": 0.001},
     {"tile": 8, "block": 64},
     {"tile": 4, "block": 1, "memory_budget_mb": 0.01},
+    {"workers": 1},
+    {"workers": 3, "memory_budget_mb": 0.02},  # many chunks over three threads
 ])
 def test_tiling_and_memory_budget_do_not_change_results(knobs: dict) -> None:
-    """Chunks, blocks and tile sizes are bookkeeping: outputs and gradients stay the same."""
+    """Chunks, blocks, tile sizes and worker threads are bookkeeping: results stay the same."""
     scene = scenes.mixed(2)
     weights = loss_weights(scene)
     leaves = _leaves(scene)

@@ -44,6 +44,9 @@ from moomins.rasterizers.torch_pairs import (
 )
 from moomins.rasterizers.torch_parallel import ChunkWorkers
 
+Block = tuple[Tensor, int, Tensor]  # positions (n,) into Schedule.tiles, list start, T at start (n,P)
+
+
 @dataclass
 class Schedule:
     """The blocks the forward pass evaluated, replayed in reverse by the backward pass.

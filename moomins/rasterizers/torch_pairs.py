@@ -40,9 +40,6 @@ def dummy_geo_row(dtype: torch.dtype, device: torch.device) -> Tensor:
     return row
 
 
-Block = tuple[Tensor, int, Tensor]  # positions (n,) into Schedule.tiles, list start, T at start (n,P)
-
-
 class Workspace:
     """Reusable (n, L, P) buffers: fresh large allocations are what is slow here."""
 

@@ -208,6 +208,12 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
 
     ``grads`` holds per tile pixel (K,P,...) upstream gradients: values (C), alpha, depth,
     median, distortion. ``background_coef`` (K,P): g_features . background, or None.
+
+    Per pixel, with A = sum w, depth = sum w z / A, mean m_bar and M2 = sum w (m - m_bar)^2
+    (distortion = A M2), the loss's derivative w.r.t. a pair's weight is
+        g_k = gF.f_k + gN.n_k + g_alpha + g_depth (z_k - depth) / A + g_dist (M2 + A (m_k - m_bar)^2)
+    and w.r.t. its depth (directly) w_k (g_depth / A + 2 g_dist A (m_k - m_bar) dm/dz) + the
+    median's g where k is the median pair (``_median_backward``).
     """
     dtype, device = geo.dtype, geo.device
     tiny = torch.finfo(dtype).tiny
@@ -216,7 +222,7 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
     depth = res.depth_sum * inv_a
     scale = far / (far - near)
     g_dist = grads["distortion"]
-    # dL/dw_k = gF.f_k + gN.n_k + g_const + g_zlin z_k + g_sq (m_k - mean)^2   (see torch_backend)
+    # g_k = gF.f_k + gN.n_k + g_const + g_zlin z_k + g_sq (m_k - mean)^2 (the docstring's g_k)
     per_pixel = {
         "g_vals": grads["values"],
         "g_const": grads["alpha"] - grads["depth"] * depth * inv_a + g_dist * res.ndc_m2,
@@ -278,7 +284,8 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
         suffix.neg_().add_(total[:, None, :])
         # dL/dalpha for kept, contributing, unclamped pairs (alpha = o G there).
         mask = torch.gt(w, 0.0, out=ws.get("keep", shape)).mul_(torch.lt(alpha, ALPHA_MAX, out=tmp))
-        d_alpha = g.mul_(pr["t_incl"]).sub_(suffix).div_(f).mul_(mask)  # (T_excl g - S) / ... see below
+        # (T_incl g - S) / (1 - alpha) = T_excl g - S / (1 - alpha)
+        d_alpha = g.mul_(pr["t_incl"]).sub_(suffix).div_(f).mul_(mask)
         # Direct depth terms: expected depth and distortion through m (the median: see below).
         if uses_distortion:
             dz = m_dev.mul_(px["g_dm"][:, None, :]).div_(z).div_(z).add_(px["g_zlin"][:, None, :]).mul_(w)
@@ -340,7 +347,6 @@ def _median_backward(geo: Tensor, bins: TileBins, schedule: Schedule, median_pos
     one-hot over every block. z = det / q_z where the 3D term wins (use3), else the centre depth.
     """
     t = bins.tile
-    p = t * t
     flat = torch.nonzero((median_pos >= 0) & (g_median != 0).reshape(median_pos.shape))
     if flat.numel() == 0:
         return
@@ -362,6 +368,7 @@ def _median_backward(geo: Tensor, bins: TileBins, schedule: Schedule, median_pos
     dz3 = dz * use3
     z3 = c[:, 7] * rq
     gqz = -dz3 * z3 * rq
+    # columns: A20, A21, qzc, det, cx, cy, zc (GEO_COLUMNS 4..10); z does not depend on the rest
     d = torch.zeros(ids.shape[0], grad.shape[1], dtype=dtype, device=geo.device)
     d[:, 4] = gqz * x
     d[:, 5] = gqz * y

@@ -3,8 +3,8 @@
 On generated die, box and metal scenes at 640x480 and 1280x960 (ground-truth masks, as the
 paper's Table 2 initialisation is evaluated), per run: the fraction of instances whose initial
 rotation is within 5 and 15 degrees of the truth after the evaluation's Sim(3) alignment over
-ALL instances (guesses included), the median error, the instances registered by SfM, and the
-wall / CPU time. Scenes are generated once into the synthetic cache ($MOOMINS_CACHE or
+ALL instances (guesses included), the median error, the instances registered by SfM and the
+same errors aligned on those alone, and the wall / CPU time (2 shared cores: noisy). Scenes are generated once into the synthetic cache ($MOOMINS_CACHE or
 ~/.cache/moomins). Not part of the tests; run it with
 
     python benchmarks/init.py [--objects die,box,metal] [--sizes 640x480,1280x960] [--seeds 0]
@@ -46,6 +46,7 @@ def run_one(method: str, scene, seed: int) -> dict:
             "within_5": float(np.mean(errors < 5)), "within_15": float(np.mean(errors < 15)),
             "median_deg": float(np.median(errors)), "wall_s": wall, "cpu_s": cpu,
             "registered_median_deg": (gt.get("registered") or {}).get("median_deg"),
+            "registered_within_15": (gt.get("registered") or {}).get("within_15"),
             "timings_s": init.report.get("timings_s"), "geometry": init.geometry}
 
 
@@ -71,11 +72,20 @@ def main() -> None:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"\n{platform.processor() or platform.machine()}, {os.cpu_count()} cores, load {load:.1f}; "
           "rotation errors after Sim(3) over all instances; GT masks\n")
-    print("| object | size | seed | method | J | registered | within 5° | within 15° | median ° | wall s | CPU s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| object | size | seed | method | J | registered | within 5° | within 15° | median ° "
+          "| registered: within 15° / median ° | wall s | CPU s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+
+    def pct(v: float | None) -> str:
+        return "–" if v is None else f"{100 * v:.0f} %"
+
+    def deg(v: float | None) -> str:
+        return "–" if v is None else f"{v:.1f}"
+
     for r in rows:
         print(f"| {r['object']} | {r['size']} | {r['seed']} | {r['method']} | {r['instances']} | {r['registered']} | "
-              f"{100 * r['within_5']:.0f} % | {100 * r['within_15']:.0f} % | {r['median_deg']:.1f} | "
+              f"{pct(r['within_5'])} | {pct(r['within_15'])} | {deg(r['median_deg'])} | "
+              f"{pct(r['registered_within_15'])} / {deg(r['registered_median_deg'])} | "
               f"{r['wall_s']:.1f} | {r['cpu_s']:.1f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))

@@ -33,6 +33,8 @@ mapper:                   # moomins/init/colmap.py (each change documented there
   min_num_matches: 8
   init_min_tri_angle: 8.0
   ignore_two_view_tracks: false
+mapper_runs: 6            # mapping runs (seeds seed, seed+1, ...) until one passes ...
+stop_quality: 0.95        # ... the visibility test: max(front, 1 - front) of its largest model
 flip:
   margin: 0.1             # |front fraction - 0.5| above this decides by visibility
 pnp:                      # moomins/init/pnp.py

@@ -97,7 +97,7 @@ def instance_name(j: int) -> str:
 
 def write_database(path: Path, K: np.ndarray, width: int, height: int,
                    features: list[InstanceFeatures], matches: dict[tuple[int, int], np.ndarray],
-                   ) -> tuple[dict[tuple[int, int], np.ndarray], dict[str, int]]:
+                   seed: int = 0) -> tuple[dict[tuple[int, int], np.ndarray], dict[str, int]]:
     """Fresh database with one camera, an image per instance, keypoints, matches and verified
     two-view geometries. Returns the verified inlier matches and {image name: instance}."""
     pycolmap = _pycolmap()
@@ -113,6 +113,7 @@ def write_database(path: Path, K: np.ndarray, width: int, height: int,
             names[instance_name(j)] = j
             db.write_keypoints(image_id, (f.xy + COLMAP_OFFSET).astype(np.float32).reshape(-1, 2))
         options = pycolmap.TwoViewGeometryOptions()
+        options.ransac.random_seed = int(seed)  # reproducible verification
         for (i, j), m in matches.items():
             m32 = np.ascontiguousarray(m, dtype=np.uint32)
             db.write_matches(image_ids[i], image_ids[j], m32)
@@ -125,20 +126,49 @@ def write_database(path: Path, K: np.ndarray, width: int, height: int,
     return verified, names
 
 
+class MapperSession:
+    """A database written once (keypoints, matches, verified geometries) and mapped as often
+    as needed: mapping runs with different seeds differ in their initial pair and in the
+    order of registration, and under weak perspective some of them end distorted or mirrored
+    (see :mod:`moomins.init.flip`), so the caller may try several."""
+
+    def __init__(self, K: np.ndarray, width: int, height: int, features: list[InstanceFeatures],
+                 matches: dict[tuple[int, int], np.ndarray], seed: int = 0,
+                 work_dir: Path | str | None = None) -> None:
+        self._tmp = tempfile.TemporaryDirectory(prefix="moomins_sfm_", dir=work_dir)
+        self.root = Path(self._tmp.name)
+        self.database = self.root / "database.db"
+        self.verified, self.names = write_database(self.database, K, width, height, features, matches, seed)
+        self.runs = 0
+
+    def map(self, settings: MapperSettings, seed: int) -> list[SfMModel]:
+        """Every model of one incremental mapping run (largest first)."""
+        pycolmap = _pycolmap()
+        if not self.verified:
+            return []
+        out = self.root / f"sparse_{self.runs}"
+        out.mkdir()
+        self.runs += 1
+        reconstructions = pycolmap.incremental_mapping(str(self.database), str(self.root), str(out),
+                                                       mapper_options(settings, seed))
+        models = [from_reconstruction(r, self.names, f"colmap model {k} (seed {seed})")
+                  for k, r in sorted(reconstructions.items())]
+        models.sort(key=lambda m: (-len(m.R), -m.num_points))
+        return models
+
+    def close(self) -> None:
+        self._tmp.cleanup()
+
+    def __enter__(self) -> "MapperSession":
+        return self
+
+    def __exit__(self, *args: object) -> None:
+        self.close()
+
+
 def run_mapper(K: np.ndarray, width: int, height: int, features: list[InstanceFeatures],
                matches: dict[tuple[int, int], np.ndarray], settings: MapperSettings, seed: int,
                work_dir: Path | None = None) -> tuple[list[SfMModel], dict[tuple[int, int], np.ndarray]]:
-    """Every model of COLMAP's incremental mapping (largest first) and the verified matches."""
-    pycolmap = _pycolmap()
-    with tempfile.TemporaryDirectory(prefix="moomins_sfm_", dir=work_dir) as tmp:
-        tmp_path = Path(tmp)
-        verified, names = write_database(tmp_path / "database.db", K, width, height, features, matches)
-        if not verified:
-            return [], verified
-        (tmp_path / "sparse").mkdir()
-        reconstructions = pycolmap.incremental_mapping(
-            str(tmp_path / "database.db"), str(tmp_path), str(tmp_path / "sparse"),
-            mapper_options(settings, seed))
-        models = [from_reconstruction(r, names, f"colmap model {k}") for k, r in sorted(reconstructions.items())]
-    models.sort(key=lambda m: (-len(m.R), -m.num_points))
-    return models, verified
+    """Every model of one COLMAP incremental mapping (largest first) and the verified matches."""
+    with MapperSession(K, width, height, features, matches, seed, work_dir) as session:
+        return session.map(settings, seed), session.verified

@@ -2,12 +2,24 @@
 
 An instance covers 40-70 px; SIFT on the full frame finds a handful of keypoints on it, most on
 the silhouette. On a crop upsampled so that the object is ``target_size`` px across it finds
-about three times more, inside the object. Each keypoint is mapped back to full-frame pixel
+several times more, inside the object. Each keypoint is mapped back to full-frame pixel
 coordinates (OpenCV centres), so that every instance is an image of ONE shared camera.
 
-Per keypoint we keep, besides the RootSIFT descriptor, the mean Lab colour around it: SIFT sees
-only intensity, and the faces of a textured object related by a symmetry of its shape differ
-mostly in colour; the colour lets the matcher reject those pairs before any geometry.
+**Affine-simulated views.** Instances resting on different faces see a given face of the
+object frontally in one and inclined by ~60 degrees in another; SIFT does not match across
+that. Each crop is therefore also described in ``tilt_angles`` views stretched by ``tilt``
+along evenly spaced directions (the affine simulation of ASIFT), in which inclined faces look
+frontal; their keypoints are mapped back to the crop. Measured on a 40-die scene: pairs of
+instances with different faces up that share >= 10 correct matches went from 39 to 131, and
+all 40 dice registered (instead of 13 in the largest model). Keypoints of different views at
+one location (within ``duplicate_px``) share a representative index (``rep``), so that one
+location is one keypoint for the mapper.
+
+Per keypoint we keep, besides the RootSIFT descriptor, the mean Lab colour around it and the
+colour LAYOUT around it (:func:`_context`: the blurred Lab colour on an oriented 4 x 4 grid of
+half-width ``context_object`` of the object's size). SIFT sees only intensity, and the faces of
+a textured object related by a symmetry of its shape share intensity patterns (the same
+numeral badge, the same stripes) but not colours; see :mod:`moomins.init.matching`.
 
 Keypoints whose centre lies within ``erode_px`` of the silhouette are dropped: their descriptor
 mixes object and support (or the fill colour), which no other instance shares.

@@ -117,6 +117,11 @@ def observed_front_fraction(model: SfMModel) -> float:
     return float(np.average(fronts, weights=counts))
 
 
+def _median_error(model: SfMModel, K: np.ndarray, features: list[InstanceFeatures]) -> float:
+    errors = reprojection_errors(model, K, features)
+    return float(np.median(errors)) if len(errors) else float("inf")
+
+
 def resolve_model_flip(model: SfMModel, K: np.ndarray, width: int, height: int,
                        features: list[InstanceFeatures], margin: float = 0.1,
                        iterations: int = 50) -> tuple[SfMModel, FlipDecision]:
@@ -131,8 +136,8 @@ def resolve_model_flip(model: SfMModel, K: np.ndarray, width: int, height: int,
         return (mirror_model(model) if mirrored else model), FlipDecision(front, None, None, mirrored, "visibility")
     adjusted = bundle_adjust(model, K, width, height, features, iterations)
     adjusted_mirror = bundle_adjust(mirror_model(model), K, width, height, features, iterations)
-    err = float(np.median(reprojection_errors(adjusted, K, features)))
-    err_m = float(np.median(reprojection_errors(adjusted_mirror, K, features)))
+    err = _median_error(adjusted, K, features)
+    err_m = _median_error(adjusted_mirror, K, features)
     mirrored = err_m < err
     return (adjusted_mirror if mirrored else adjusted), FlipDecision(front, err, err_m, mirrored, "reprojection")
 

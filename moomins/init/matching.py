@@ -4,15 +4,19 @@ Why appearance first: the instances are copies of one object, and an object with
 shape (a dodecahedral die, a box) shows faces that look alike in intensity (the same numeral
 badge, the same stripe pattern) on faces related by a symmetry rotation. A match between such
 faces is consistent with SOME epipolar geometry — that of the symmetric pose — so geometric
-verification cannot reject it (measured: about a third of verified plain-SIFT matches). The
-faces differ in colour, but the colour right at a keypoint is often the shared white or black
-of the pattern; the colour LAYOUT around it, at the scale of a face (``context_object`` of the
-object's size, see :mod:`moomins.init.features`), is not.
+verification cannot reject it. The faces differ in colour, but the colour right at a keypoint
+is often the shared white or black of the pattern (a mean-colour gate at the keypoint kept
+66 % correct matches at best); the colour LAYOUT around it at the scale of a face
+(:mod:`moomins.init.features`) is not: on a 40-die scene, 86 % of the wrong SIFT matches
+(ratio 0.8) paired different faces; plain SIFT matching (ratio 0.8) gave 52 % correct
+candidate matches, the layout gate at ratio 0.9 gives 91 % (97 % after COLMAP's verification)
+and more correct matches in all (7540 against 6904).
 
 Per pair: RootSIFT nearest neighbours in both directions (mutual), Lowe's ratio test, then
-the context gate (RMS chroma difference on the oriented grid) and an optional mean-colour
-gate. Measured on a 40-die scene: 83 % of candidate matches correct with SIFT alone at ratio
-0.8 ... 92 % after the context gate at ratio 0.9, with more correct matches kept.
+the layout gate (RMS chroma difference on the oriented grid; the layout with its mean removed
+for grey images) and an optional mean-colour gate. Keypoints of simulated views are matched
+only against original keypoints (both directions), the ratio test's second neighbour is taken
+at another location, and matches are expressed with each location's representative keypoint.
 """
 
 from __future__ import annotations

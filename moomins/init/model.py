@@ -21,6 +21,12 @@ from moomins.init.features import InstanceFeatures
 COLMAP_OFFSET = 0.5
 
 
+def quiet(pycolmap) -> None:
+    """COLMAP logs every bundle adjustment at INFO level; keep warnings and errors only (the
+    mapper resets the level, so this is called before each solver call)."""
+    pycolmap.logging.minloglevel = 2
+
+
 @dataclass
 class SfMModel:
     """Registered instances, 3D points and their observations. P points, O observations.
@@ -179,6 +185,7 @@ def bundle_adjust(model: SfMModel, K: np.ndarray, width: int, height: int,
 
     if len(model.R) < 2 or model.num_points < 3:
         return model.copy()
+    quiet(pycolmap)
     reconstruction, image_id, point_ids = to_reconstruction(model, K, width, height, features)
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = False
@@ -197,5 +204,8 @@ def bundle_adjust(model: SfMModel, K: np.ndarray, width: int, height: int,
         pose = reconstruction.images[n].cam_from_world()
         out.R[j] = np.asarray(pose.rotation.matrix(), np.float64)
         out.t[j] = np.asarray(pose.translation, np.float64)
-    out.points = np.array([reconstruction.points3D[i].xyz for i in point_ids], np.float64).reshape(-1, 3)
-    return out
+    # COLMAP may delete a point during the adjustment (e.g. one that ends behind a camera).
+    kept = np.array([reconstruction.exists_point3D(i) for i in point_ids], bool)
+    out.points = np.array([reconstruction.points3D[i].xyz if k else out.points[n]
+                           for n, (i, k) in enumerate(zip(point_ids, kept))], np.float64).reshape(-1, 3)
+    return out if kept.all() else out.keep_points(kept)

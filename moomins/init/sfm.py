@@ -12,7 +12,8 @@ is too sparse, in SfM units or, with a metric prior, in mm (:mod:`moomins.init.s
 2. matches filtered by the colour layout around each keypoint before any geometry
    (:mod:`.matching`) — the remedy for symmetric confusion;
 3. COLMAP's verification and incremental mapping with the options of :mod:`.colmap`, every
-   model kept;
+   model kept; up to ``mapper_runs`` runs with successive seeds, the first whose largest
+   model passes the visibility test kept (:func:`_best_mapping`);
 4. each model's depth flip resolved by the visibility of its points (:mod:`.flip`);
 5. the largest model grown by registering every other instance by 2D-3D matching and PnP,
    the other models merged through the instances they share with it, bundle adjustment
@@ -39,7 +40,7 @@ import numpy as np
 
 from moomins.errors import ConfigError
 from moomins.init.base import Initialisation
-from moomins.init.colmap import MapperSettings, run_mapper
+from moomins.init.colmap import MapperSession, MapperSettings
 from moomins.init.features import SiftOptions, extract_features
 from moomins.init.flip import observed_front_fraction, resolve_model_flip, robust_centre
 from moomins.init.guess import guess_poses, mask_geometry, recentre
@@ -159,6 +160,35 @@ def _finish(scene: MultiInstanceScene, model: SfMModel | None, features: list | 
     return Initialisation(R=R, t=t, units=units, report=report, **geometry)
 
 
+def _best_mapping(session: MapperSession, settings: MapperSettings, seed: int, J: int, runs: int,
+                  stop_quality: float) -> tuple[list[SfMModel], list[dict[str, Any]]]:
+    """The models of the best of up to ``runs`` mapping runs (seeds seed, seed + 1, ...).
+
+    Under weak perspective a run may end mirrored or, worse, distorted with some instances
+    flipped against the others, while registering everything (measured on one 40-die scene:
+    3 of 6 seeds). The visibility of the largest model tells them apart without ground truth:
+    its front fraction (:func:`moomins.init.flip.observed_front_fraction`) is ~1 for a
+    correct model, ~0 for a mirrored one (fixed by the flip step) and in between for a
+    distorted one. Quality = max(front, 1 - front), weighted down for models smaller than half
+    the instances; the runs stop at the first of quality >= ``stop_quality`` and that size."""
+    best, best_score, log = [], -1.0, []
+    for k in range(max(runs, 1)):
+        models = session.map(settings, seed + k)
+        if not models:
+            log.append({"seed": seed + k, "instances": 0})
+            continue
+        front = observed_front_fraction(models[0])
+        quality = max(front, 1.0 - front)
+        size = len(models[0].R)
+        score = quality * min(1.0, size / (0.5 * J))
+        log.append({"seed": seed + k, "instances": size, "models": len(models), "front": round(front, 3)})
+        if score > best_score:
+            best, best_score = models, score
+        if quality >= stop_quality and size >= 0.5 * J:
+            break
+    return best, log
+
+
 def _timed(report: dict[str, Any], key: str, started: float) -> None:
     report.setdefault("timings_s", {})[key] = round(time.time() - started, 3)
 
@@ -187,7 +217,11 @@ def sfm_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any], seed: 
     report["matched_pairs"] = len(matches)
 
     started = time.time()
-    models, verified = run_mapper(K, W, H, features, matches, settings, seed, cfg.get("work_dir"))
+    with MapperSession(K, W, H, features, matches, seed, cfg.get("work_dir")) as session:
+        verified = session.verified
+        models, report["mapper_runs"] = _best_mapping(session, settings, seed, scene.J,
+                                                      int(cfg.get("mapper_runs", 6)),
+                                                      float(cfg.get("stop_quality", 0.95)))
     _timed(report, "mapping", started)
     report["verified_pairs"] = len(verified)
     report["models"] = [{"source": m.source, "instances": len(m.R), "points": m.num_points} for m in models]

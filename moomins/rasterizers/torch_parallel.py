@@ -27,20 +27,23 @@ class ChunkWorkers:
     each worker thread its own object (workspace, gradient accumulators).
 
     workers: torch.get_num_threads() on CPU (set ``torch.set_num_threads`` to choose), 1 on CUDA.
-    While inside, torch's intra-op thread count is 1 (restored on exit).
+    While inside, on CPU, torch's intra-op thread count is 1 whatever the worker count
+    (restored on exit).
     """
 
     def __init__(self, device: torch.device, workers: Optional[int] = None) -> None:
-        self.workers = 1 if device.type != "cpu" else max(1, workers or torch.get_num_threads())
+        self.cpu = device.type == "cpu"
+        self.workers = 1 if not self.cpu else max(1, workers or torch.get_num_threads())
         self._saved: Optional[int] = None
         self._locals: dict[tuple[int, str], Any] = {}
         self._lock = threading.Lock()
         self._pool: Optional[ThreadPoolExecutor] = None
 
     def __enter__(self) -> "ChunkWorkers":
-        if self.workers > 1:
+        if self.cpu and torch.get_num_threads() > 1:
             self._saved = torch.get_num_threads()
             torch.set_num_threads(1)
+        if self.workers > 1:
             self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="moomins-raster")
         return self
 

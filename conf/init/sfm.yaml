@@ -31,7 +31,7 @@ mapper:                   # moomins/init/colmap.py (each change documented there
   init_min_num_inliers: 30
   abs_pose_min_num_inliers: 12
   min_num_matches: 8
-  init_min_tri_angle: 8.0
+  init_min_tri_angle: 16.0
   ignore_two_view_tracks: false
 mapper_runs: 6            # mapping runs (seeds seed, seed+1, ...) until one passes ...
 stop_quality: 0.95        # ... the visibility test: max(front, 1 - front) of its largest model

@@ -14,21 +14,20 @@ Mapper options (:func:`mapper_options`), each changed from COLMAP's default for 
 - ``min_model_size`` = 3 (default 10): objects lying upside up and upside down form separate
   view groups; the default silently drops the smaller ones.
 - ``init_min_num_inliers`` = 30 (100), ``abs_pose_min_num_inliers`` = 12 (30),
-  ``min_num_matches`` = 8 (15): an instance of 40-70 px has 100-400 keypoints in all.
+  ``min_num_matches`` = 8 (15): an instance of 40-70 px has 300 original keypoints in all.
 - ``ignore_two_view_tracks`` = False (True): with a few dozen images most points are seen twice.
-- ``init_min_tri_angle`` = 8 (16): pairs of instances differ by large rotations, but those are
-  the pairs with the fewest matches; a smaller angle lets the mapper start from a well-matched
-  pair (the flip check and the later bundle adjustment decide what is kept).
-- ``random_seed`` = the run's seed and one thread: runs are reproducible.
+- ``random_seed`` = the run's seed (also for the two-view RANSAC) and one thread: runs are
+  reproducible. Under weak perspective some seeds end in a mirrored or distorted model;
+  :class:`MapperSession` maps one database several times so that the caller can choose
+  (``init=sfm`` keeps the first run that passes the visibility test of :mod:`.flip`).
 
 ``plain=True`` (``init=sfm_plain``, the paper's variant) keeps COLMAP's defaults except what a
-fixed calibrated camera requires (the focal length and extra parameters are not refined) and
-``min_model_size``, documented in conf/init/sfm_plain.yaml.
+fixed calibrated camera requires (the focal length and extra parameters are not refined), the
+seed and the thread count; ``min_model_size`` is its config key (default 10, COLMAP's).
 """
 
 from __future__ import annotations
 
-import logging
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,9 +37,7 @@ import numpy as np
 
 from moomins.errors import BackendUnavailableError
 from moomins.init.features import InstanceFeatures
-from moomins.init.model import COLMAP_OFFSET, SfMModel, colmap_camera, from_reconstruction
-
-log = logging.getLogger(__name__)
+from moomins.init.model import COLMAP_OFFSET, SfMModel, colmap_camera, from_reconstruction, quiet
 
 
 def _pycolmap() -> Any:
@@ -49,7 +46,7 @@ def _pycolmap() -> Any:
     except ImportError:
         raise BackendUnavailableError("init=sfm needs pycolmap (pip install pycolmap); or use "
                                       "init=gt_noise on a scene with ground truth") from None
-    pycolmap.logging.minloglevel = 2  # COLMAP's INFO lines would flood the run log
+    quiet(pycolmap)  # COLMAP's INFO lines would flood the run log
     return pycolmap
 
 
@@ -61,7 +58,7 @@ class MapperSettings:
     init_min_num_inliers: int = 30
     abs_pose_min_num_inliers: int = 12
     min_num_matches: int = 8
-    init_min_tri_angle: float = 8.0
+    init_min_tri_angle: float = 16.0
     ignore_two_view_tracks: bool = False
     plain: bool = False
 

@@ -18,8 +18,9 @@ Two pieces of evidence decide, both used by :func:`resolve_model_flip`:
    well below for the mirror. This is decisive whenever the instances see the object from
    several sides, and independent of the (tiny) perspective.
 2. **Reprojection.** Both hypotheses are bundle-adjusted; the perspective residual is
-   smaller for the true one. It is the tie-breaker when the visibility is inconclusive
-   (a cloud seen from one side only).
+   smaller for the true one. It decides when the visibility is inconclusive: a front
+   fraction near 1/2, or a flat cloud (:func:`visibility_informative`; a box seen from its
+   top has half its points in front of the centre whatever the pose).
 
 A single instance can also sit in the wrong one of two poses that explain a nearly planar
 patch (the planar-pose ambiguity): :func:`flip_instance` builds that alternative for one
@@ -105,6 +106,20 @@ class FlipDecision:
                 "mirrored": self.mirrored, "evidence": self.evidence}
 
 
+def thickness(model: SfMModel) -> float:
+    """Smallest / largest spread (singular value) of the centred cloud: 0 for a plane."""
+    if model.num_points < 4:
+        return 0.0
+    spread = np.linalg.svd(model.points - robust_centre(model.points), compute_uv=False)
+    return float(spread[-1] / max(spread[0], 1e-12))
+
+
+def visibility_informative(model: SfMModel, min_thickness: float = 0.25) -> bool:
+    """Whether the visibility test can decide: a flat cloud (a box's top face, one side of
+    an object) has half of any camera's points in front of its centre whatever the pose."""
+    return thickness(model) >= min_thickness
+
+
 def observed_front_fraction(model: SfMModel) -> float:
     """Fraction of all observations whose point is nearer to its camera than the centre."""
     c = robust_centre(model.points)
@@ -131,7 +146,7 @@ def resolve_model_flip(model: SfMModel, K: np.ndarray, width: int, height: int,
     adjustment of the mirror may fold points, which are poorly constrained in depth under
     weak perspective, to the near side and so erase the evidence."""
     front = observed_front_fraction(model)
-    if abs(front - 0.5) > margin:
+    if abs(front - 0.5) > margin and visibility_informative(model):
         mirrored = front < 0.5
         return (mirror_model(model) if mirrored else model), FlipDecision(front, None, None, mirrored, "visibility")
     adjusted = bundle_adjust(model, K, width, height, features, iterations)

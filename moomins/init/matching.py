@@ -59,11 +59,6 @@ def _context_vectors(features: InstanceFeatures) -> np.ndarray | None:
     return part.reshape(len(features), -1).astype(np.float64) / np.sqrt(cells)
 
 
-def _pairwise(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    d2 = (a ** 2).sum(1)[:, None] + (b ** 2).sum(1)[None, :] - 2.0 * a @ b.T
-    return np.sqrt(np.maximum(d2, 0.0))
-
-
 def _ratio_nearest(similarity: np.ndarray, ratio: float, rep_cols: np.ndarray | None,
                    duplicate_px: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Per row: the most similar column and whether it passes Lowe's ratio test.
@@ -206,10 +201,3 @@ def match_all(features: list[InstanceFeatures], options: MatchOptions | None = N
                 out[(i, j)] = m
     return out
 
-
-def context_distances(a: InstanceFeatures, b: InstanceFeatures) -> np.ndarray:
-    """(N_a, N_b) RMS context differences (for PnP against a model's descriptors)."""
-    ca, cb = _context_vectors(a), _context_vectors(b)
-    if ca is None or cb is None:
-        return np.zeros((len(a), len(b)))
-    return _pairwise(ca, cb)

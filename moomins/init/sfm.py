@@ -42,7 +42,7 @@ from moomins.errors import ConfigError
 from moomins.init.base import Initialisation
 from moomins.init.colmap import MapperSession, MapperSettings
 from moomins.init.features import SiftOptions, extract_features
-from moomins.init.flip import observed_front_fraction, resolve_model_flip, robust_centre
+from moomins.init.flip import observed_front_fraction, resolve_model_flip, robust_centre, thickness
 from moomins.init.guess import guess_poses, mask_geometry, recentre
 from moomins.init.matching import MatchOptions, match_all
 from moomins.init.merge import merge_into
@@ -170,7 +170,8 @@ def _best_mapping(session: MapperSession, settings: MapperSettings, seed: int, J
     its front fraction (:func:`moomins.init.flip.observed_front_fraction`) is ~1 for a
     correct model, ~0 for a mirrored one (fixed by the flip step) and in between for a
     distorted one. Quality = max(front, 1 - front), weighted down for models smaller than half
-    the instances; the runs stop at the first of quality >= ``stop_quality`` and that size."""
+    the instances; the runs stop at the first of quality >= ``stop_quality`` and that size. (For
+    a flat cloud the quality is noise and the flip step decides by reprojection instead.)"""
     best, best_score, log = [], -1.0, []
     for k in range(max(runs, 1)):
         models = session.map(settings, seed + k)
@@ -181,7 +182,8 @@ def _best_mapping(session: MapperSession, settings: MapperSettings, seed: int, J
         quality = max(front, 1.0 - front)
         size = len(models[0].R)
         score = quality * min(1.0, size / (0.5 * J))
-        log.append({"seed": seed + k, "instances": size, "models": len(models), "front": round(front, 3)})
+        log.append({"seed": seed + k, "instances": size, "models": len(models), "front": round(front, 3),
+                    "thickness": round(thickness(models[0]), 3)})
         if score > best_score:
             best, best_score = models, score
         if quality >= stop_quality and size >= 0.5 * J:

@@ -49,7 +49,9 @@ def test_sfm_report_counts_stages_models_and_flips(sfm_die) -> None:
     assert report["stages"]["colmap"] <= report["stages"]["final"] <= sfm_die.R.shape[0]
     assert report["models"] and all(m["instances"] >= 3 for m in report["models"])
     assert {"models", "models_mirrored", "final"} <= set(report["flips"])
-    assert report["front_fraction"] > 0.6  # the kept model sees the near side of the object
+    assert report["front_fraction"] > 0.9  # the kept model sees the near side of the object
+    runs = report["mapper_runs"]
+    assert 1 <= len(runs) <= 6 and max(runs[-1]["front"], 1 - runs[-1]["front"]) >= 0.95
     assert sfm_die.geometry == "points" and len(sfm_die.points) > 200
 
 

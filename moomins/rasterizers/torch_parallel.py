@@ -82,22 +82,27 @@ class ChunkWorkers:
         return [value for (_, k), value in self._locals.items() if k == key]
 
 
+_GATE_LOCK = threading.Lock()
+_GATE_STATE = {"depth": 0, "saved": 1}  # process-wide: gates of several renders may interleave
+
+
 class IntraOpGate:
     """Runs the autograd backward of the ops between ``inputs(...)`` and ``outputs(...)`` (the
     shared projection) with one intra-op thread, for the reason in the module docstring.
 
-    ``outputs`` wraps tensors in an identity whose backward sets 1 thread; ``inputs`` wraps tensors
-    in an identity whose backward restores the count once every wrapped input has passed;
-    ``watch(leaf)`` restores when that leaf's gradient is computed (``means2d``: it is a leaf of
-    the projection, so a backward that only asks for it never reaches the inputs). Only the
-    thread count is touched, never values; an interrupted backward leaves at worst 1 thread until
-    the next gate restores it.
+    ``outputs`` wraps tensors in an identity whose backward opens the gate (1 thread); ``inputs``
+    wraps tensors in an identity whose backward closes it once every wrapped input has passed;
+    ``watch(leaf)`` closes it when that leaf's gradient is computed (``means2d``: a leaf of the
+    projection, so a backward that asks only for it never reaches the inputs). Open gates nest
+    process-wide (several renders in one loss), and the thread count is restored when the last
+    closes. Only the thread count is touched, never values.
     """
 
     def __init__(self, device: torch.device) -> None:
         self.active = device.type == "cpu" and torch.get_num_threads() > 1
-        self._saved: Optional[int] = None
         self._pending = 0
+        self._remaining = 0
+        self._open = False
         self._lock = threading.Lock()
 
     def inputs(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -122,19 +127,28 @@ class IntraOpGate:
 
     def _single(self) -> None:
         with self._lock:
-            if self._saved is None:
-                self._saved = torch.get_num_threads()
-                self._remaining = self._pending
+            if self._open:
+                return
+            self._open = True
+            self._remaining = self._pending
+        with _GATE_LOCK:
+            if _GATE_STATE["depth"] == 0:
+                _GATE_STATE["saved"] = torch.get_num_threads()
                 torch.set_num_threads(1)
+            _GATE_STATE["depth"] += 1
 
     def _restore(self, force: bool = False) -> None:
         with self._lock:
-            if self._saved is None:
+            if not self._open:
                 return
             self._remaining -= 0 if force else 1
-            if force or self._remaining <= 0:
-                torch.set_num_threads(self._saved)
-                self._saved = None
+            if not (force or self._remaining <= 0):
+                return
+            self._open = False
+        with _GATE_LOCK:
+            _GATE_STATE["depth"] -= 1
+            if _GATE_STATE["depth"] == 0:
+                torch.set_num_threads(_GATE_STATE["saved"])
 
 
 class _Single(torch.autograd.Function):

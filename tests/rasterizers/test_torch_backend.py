@@ -308,3 +308,25 @@ def test_working_memory_is_set_by_the_budget_not_the_image(monkeypatch: pytest.M
             assert out.meta["n_pairs"] * 8 * 20 > 20 * budget_mb * 2**20  # they would not have fit
         peaks.clear()
         live.clear()
+
+
+def test_thread_count_is_restored_after_forward_and_backward() -> None:
+    """The backend runs its own ops with one intra-op thread (see torch_parallel) and must hand
+    the caller's setting back: after forward, after backward of two renders in one loss, and
+    after a backward that asks only for means2d."""
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        scene = scenes.mixed(0)
+        leaves = _leaves(scene)
+        a = rasterize_torch(*scene.args(), **scene.kwargs())
+        b = rasterize_torch(*scene.args(), **scene.kwargs())
+        assert torch.get_num_threads() == 2
+        (a.features.sum() + b.alpha.sum()).backward()
+        assert torch.get_num_threads() == 2
+        assert leaves["means"].grad is not None
+        c = rasterize_torch(*scene.args(), **scene.kwargs())
+        torch.autograd.grad(c.alpha.sum(), [c.means2d])
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

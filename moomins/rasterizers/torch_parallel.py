@@ -94,8 +94,9 @@ class IntraOpGate:
     wraps tensors in an identity whose backward closes it once every wrapped input has passed;
     ``watch(leaf)`` closes it when that leaf's gradient is computed (``means2d``: a leaf of the
     projection, so a backward that asks only for it never reaches the inputs). Open gates nest
-    process-wide (several renders in one loss), and the thread count is restored when the last
-    closes. Only the thread count is touched, never values.
+    process-wide and the thread count is restored when the last closes; this is defensive (the
+    autograd engine finishes one render's projection before the next one's, so gates of several
+    renders in one loss do not interleave in practice). Only the thread count is touched.
     """
 
     def __init__(self, device: torch.device) -> None:

@@ -10,6 +10,11 @@ or iterate :data:`FAMILIES` (name -> builder).
     off_screen    surfels whose footprint is partly (or wholly) outside the image
     one_tile_stop many opaque surfels inside one 4x4 tile: the T < 1e-4 stop is reached
     mixed         a bit of everything, with a background
+    fronto_parallel(...)  one surfel facing the camera (closed-form footprint and depth)
+
+Helpers: ``OUTPUT_KEYS``, ``output`` (RasterOutput or reference dict by name), ``loss_weights``
+and ``weighted_loss`` (one scalar exercising every output), ``contributing_pairs`` (brute-force
+per-pair alpha >= 1/255 and depth >= near mask), ``rel_err``.
 """
 
 from __future__ import annotations
@@ -249,6 +254,38 @@ def weighted_loss(out, weights: dict[str, Tensor]) -> Tensor:
         value = output(out, key)
         total = total + (value * w.to(device=value.device, dtype=value.dtype)).sum()
     return total  # type: ignore[return-value]
+
+
+def contributing_pairs(scene: Scene, apply_near: bool = True) -> Tensor:
+    """(M, H, W) bool: pair (surfel, pixel) has alpha >= 1/255 and depth >= near (the contract's
+    definitions, written out per surfel in float64, independent of any backend). With
+    ``apply_near=False`` the per-pair near-plane test is left out (the centre test stays)."""
+    from tests.rasterizers.dense_reference import _rotation
+
+    s = scene.to(torch.float64)
+    rot = _rotation(s.quats)
+    ys, xs = torch.meshgrid(torch.arange(s.height, dtype=torch.float64),
+                            torch.arange(s.width, dtype=torch.float64), indexing="ij")
+    out = torch.zeros(s.n, s.height, s.width, dtype=torch.bool)
+    for i in range(s.n):
+        p = s.means[i]
+        if not (s.near < float(p[2]) < s.far) or float(s.opacities[i]) <= 1 / 255:
+            continue
+        m = s.K @ torch.stack([s.scales[i, 0] * rot[i, :, 0], s.scales[i, 1] * rot[i, :, 1], p], 1)
+        hu = xs[..., None] * m[2] - m[0]
+        hv = ys[..., None] * m[2] - m[1]
+        q = torch.linalg.cross(hu, hv, dim=-1)
+        grazing = q[..., 0] ** 2 + q[..., 1] ** 2 >= 1e4 * q[..., 2] ** 2
+        qz = torch.where(grazing, torch.ones_like(q[..., 2]), q[..., 2])
+        u, v = q[..., 0] / qz, q[..., 1] / qz
+        rho3 = torch.where(grazing, torch.full_like(u, float("inf")), u * u + v * v)
+        c = m[:2, 2] / m[2, 2]
+        rho2 = 2 * ((xs - c[0]) ** 2 + (ys - c[1]) ** 2)
+        use3 = rho3 <= rho2
+        depth = torch.where(use3, torch.where(grazing, m[2, 2], u * m[2, 0] + v * m[2, 1] + m[2, 2]), m[2, 2])
+        alpha = (s.opacities[i] * torch.exp(-0.5 * torch.where(use3, rho3, rho2))).clamp_max(0.99)
+        out[i] = (alpha >= 1 / 255) & ((depth >= s.near) | (not apply_near))
+    return out
 
 
 def rel_err(a: Tensor, b: Tensor) -> float:

@@ -10,37 +10,9 @@ from moomins.rasterizers.projection import project_surfels
 from moomins.rasterizers.torch_binning import bin_surfels, repeat_index
 from tests.rasterizers import scenes
 from tests.rasterizers.dense_reference import _rotation
+from tests.rasterizers.scenes import contributing_pairs
 
 FAMILIES = sorted(scenes.FAMILIES)
-
-
-def contributing_pairs(scene: scenes.Scene) -> torch.Tensor:
-    """(M, H, W) bool: pair (surfel, pixel) has alpha >= 1/255 and depth >= near (the contract's
-    definitions, written out per surfel in float64, independent of the code under test)."""
-    s = scene.to(torch.float64)
-    rot = _rotation(s.quats)
-    ys, xs = torch.meshgrid(torch.arange(s.height, dtype=torch.float64),
-                            torch.arange(s.width, dtype=torch.float64), indexing="ij")
-    out = torch.zeros(s.n, s.height, s.width, dtype=torch.bool)
-    for i in range(s.n):
-        p = s.means[i]
-        if not (s.near < float(p[2]) < s.far) or float(s.opacities[i]) <= 1 / 255:
-            continue
-        m = s.K @ torch.stack([s.scales[i, 0] * rot[i, :, 0], s.scales[i, 1] * rot[i, :, 1], p], 1)
-        hu = xs[..., None] * m[2] - m[0]
-        hv = ys[..., None] * m[2] - m[1]
-        q = torch.linalg.cross(hu, hv, dim=-1)
-        grazing = q[..., 0] ** 2 + q[..., 1] ** 2 >= 1e4 * q[..., 2] ** 2
-        qz = torch.where(grazing, torch.ones_like(q[..., 2]), q[..., 2])
-        u, v = q[..., 0] / qz, q[..., 1] / qz
-        rho3 = torch.where(grazing, torch.full_like(u, float("inf")), u * u + v * v)
-        c = m[:2, 2] / m[2, 2]
-        rho2 = 2 * ((xs - c[0]) ** 2 + (ys - c[1]) ** 2)
-        use3 = rho3 <= rho2
-        depth = torch.where(use3, torch.where(grazing, m[2, 2], u * m[2, 0] + v * m[2, 1] + m[2, 2]), m[2, 2])
-        alpha = (s.opacities[i] * torch.exp(-0.5 * torch.where(use3, rho3, rho2))).clamp_max(0.99)
-        out[i] = (alpha >= 1 / 255) & (depth >= s.near)
-    return out
 
 
 def _project(scene: scenes.Scene):

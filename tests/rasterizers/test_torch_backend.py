@@ -48,6 +48,9 @@ def test_families_reach_their_hard_cases() -> None:
     assert float(ref["transmittance"][:4, :4].max()) < 1e-3
     near = scenes.near_plane(0)
     assert bool((near.means[:, 2] < near.near).any()) and bool((near.means[:, 2] > near.near).any())
+    # ... and surfels in front of it whose footprint reaches behind it (the per-pair depth test)
+    cut = scenes.contributing_pairs(near, apply_near=False) & ~scenes.contributing_pairs(near)
+    assert bool(cut[near.means[:, 2] > near.near].any())
     off = scenes.off_screen(0)
     px = off.means[:, 0] / off.means[:, 2] * off.K[0, 0] + off.K[0, 2]
     assert bool((px < 0).any() | (px > off.width - 1).any())

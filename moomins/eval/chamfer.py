@@ -117,10 +117,17 @@ def chamfer_distance(
     iterations, rms, converged = 0, None, None
     if icp:
         src = Ve[used_e]
+        src_normals = trimesh.Trimesh(Ve, Fe, process=False).vertex_normals[used_e]
         if len(src) > max_icp_points:
-            src = src[np.random.default_rng(seed).choice(len(src), max_icp_points, replace=False)]
+            pick = np.random.default_rng(seed).choice(len(src), max_icp_points, replace=False)
+            src, src_normals = src[pick], src_normals[pick]
+        reverse = Vg[np.unique(Fg)]
+        if len(reverse) > max_icp_points:
+            reverse = reverse[np.random.default_rng(seed + 1).choice(len(reverse), max_icp_points, replace=False)]
+        # The symmetric term keeps a free scale from collapsing the reconstruction onto a patch.
         res = icp_similarity(
-            src, gt_surface, init=(s, R, t), with_scale=with_scale, trim=trim, max_iter=max_icp_iter
+            src, gt_surface, init=(s, R, t), with_scale=with_scale, trim=trim, max_iter=max_icp_iter,
+            reverse_points=reverse if with_scale else None, source_normals=src_normals,
         )
         s, R, t = res.scale, res.rotation, res.translation
         iterations, rms, converged = res.iterations, res.rms, res.converged

@@ -182,8 +182,18 @@ def icp_similarity(
     trim: float = 0.1,
     max_iter: int = 100,
     tol: float = 1e-9,
+    reverse_points: np.ndarray | None = None,
+    source_normals: np.ndarray | None = None,
 ) -> ICPResult:
     """Point-to-plane ICP with scale, registering source points (N,3) to a target surface.
+
+    reverse_points: optional (P,3) points ON the target surface (e.g. its vertices). Each of
+    them is then also matched to its nearest transformed source point (point-to-point), which
+    makes the cost symmetric. Without it a similarity ICP can collapse: shrinking the whole
+    source onto one patch of the target drives every source-to-target distance to zero. Use it
+    whenever the scale is free. source_normals (N,3), the source's unit normals at its points,
+    make that reverse term point-to-plane as well (exact for surfaces sampled at vertices);
+    without them it is point-to-point.
 
     init: (s, R, t) start, x_target ≈ s R x_source + t (e.g. the Sim(3) of the pose
     alignment); None starts from the identity. with_scale=False gives rigid ICP.
@@ -216,6 +226,28 @@ def icp_similarity(
         A = np.concatenate([np.einsum("ij,ij->i", n, y)[:, None], np.cross(y, n), n], axis=1)
         if not with_scale:
             A[:, 0] = 0.0
+        if reverse_points is not None:
+            # Target points pull on their nearest source points: x_k + ρ(σ y_k + ω × y_k + τ) ≈ g_k.
+            moved = s * src @ R.T + t
+            nearest = cKDTree(moved).query(reverse_points)[1]
+            xr = moved[nearest]
+            yr = (xr - c) / rho
+            if source_normals is not None:
+                nr = source_normals[nearest] @ R.T
+                rows = np.concatenate([np.einsum("ij,ij->i", nr, yr)[:, None], np.cross(yr, nr), nr], axis=1)
+                rr = np.einsum("ij,ij->i", nr, xr - reverse_points) / rho
+            else:
+                eye = np.eye(3)
+                rows = np.concatenate([
+                    yr[:, :, None],  # d/dσ
+                    np.stack([np.cross(eye[k], yr) for k in range(3)], axis=2),  # d/dω_k: e_k × y
+                    np.broadcast_to(eye, (len(yr), 3, 3)),  # d/dτ
+                ], axis=2).reshape(-1, 7)
+                rr = ((xr - reverse_points) / rho).reshape(-1)
+            if not with_scale:
+                rows[:, 0] = 0.0
+            A = np.concatenate([A, rows])
+            r = np.concatenate([r, rr])
         delta = np.linalg.lstsq(A, -r, rcond=1e-10)[0]
         sigma, omega, tau = delta[0], delta[1:4], delta[4:]
         dR = _rotvec_to_matrix(omega)

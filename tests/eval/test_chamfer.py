@@ -167,3 +167,23 @@ def test_icp_with_partial_overlap_and_outliers() -> None:
     assert abs(bad.scale / known[0] - 1) > 1e-2
     with pytest.raises(ValueError):
         icp_similarity(src, gt, trim=1.0)
+
+
+def test_symmetric_term_keeps_similarity_icp_from_collapsing() -> None:
+    """A sphere against a flat box: one-way point-to-plane ICP with a free scale shrinks the
+    sphere onto the box faces; matching the box's points back to the sphere prevents it."""
+    import trimesh
+
+    from moomins.eval.icp import TriangleSurface, icp_similarity
+
+    est = trimesh.creation.icosphere(3, 1.0)
+    gt = trimesh.creation.box((2.0, 2.0, 0.6))
+    surface = TriangleSurface(gt.vertices, gt.faces)
+    start = (1.0, np.eye(3), np.zeros(3))
+    one_way = icp_similarity(est.vertices, surface, init=start, trim=0.1)
+    samples = np.asarray(trimesh.sample.sample_surface(gt, 3000, seed=0)[0])
+    symmetric = icp_similarity(est.vertices, surface, init=start, trim=0.1, reverse_points=samples)
+    with_normals = icp_similarity(est.vertices, surface, init=start, trim=0.1, reverse_points=samples,
+                                  source_normals=np.asarray(est.vertex_normals))
+    assert one_way.scale < 0.6  # the failure this guards against
+    assert 0.85 < symmetric.scale < 1.1 and 0.85 < with_normals.scale < 1.1

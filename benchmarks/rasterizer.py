@@ -8,7 +8,8 @@ of 36-70 px in the image, scale ~ nearest-neighbour spacing, instances on a grid
 gets the same scene and the same loss (a fixed random weighting of every output, passed as the
 outputs' gradients so no loss op is timed), warm-up once, then ``--repeats`` timed runs; the
 table shows medians. "pairs" is what the backend reports as
-evaluated (``meta["n_pairs"]``; for the dense baseline H W M). The dense baseline runs on a slice
+evaluated (``meta["n_pairs"]``; for the dense baseline H W M); "cpu ms" is the process CPU time
+of forward + backward (all threads; on a shared machine it moves less than wall time). The dense baseline runs on a slice
 of ``--dense-pixels`` pixels and is scaled linearly to the image (its cost is the same for every
 pixel). Peak memory is the rise of the process's peak RSS over the run (CPU; reset through
 /proc/self/clear_refs) or torch's peak allocation (CUDA). Default backends: every registered one
@@ -135,6 +136,7 @@ def time_backend(fn: Callable, scene: BenchScene, repeats: int, device: str) -> 
             leaf.grad = None
         with PeakMemory(device) as mem:
             _sync(device)
+            c0 = time.process_time()
             t0 = time.perf_counter()
             out = fn(*scene.args(), **scene.kwargs())
             _sync(device)
@@ -144,8 +146,9 @@ def time_backend(fn: Callable, scene: BenchScene, repeats: int, device: str) -> 
             torch.autograd.backward([getattr(out, k) for k in weights], list(weights.values()))
             _sync(device)
             t2 = time.perf_counter()
+            c2 = time.process_time()
         if i:
-            runs.append({"fwd": t1 - t0, "bwd": t2 - t1, "total": t2 - t0, "peak": mem.peak})
+            runs.append({"fwd": t1 - t0, "bwd": t2 - t1, "total": t2 - t0, "cpu": c2 - c0, "peak": mem.peak})
         pairs = float(out.meta.get("n_pairs", float("nan")))
         del out
     return _summary(runs, pairs)
@@ -173,16 +176,19 @@ def time_dense(scene: BenchScene, repeats: int, device: str, slice_pixels: int,
         for leaf in leaves:
             leaf.grad = None
         with PeakMemory(device) as mem:
+            c0 = time.process_time()
             r = dense_slice(*scene.args(), scene.background, scene.near, scene.far, pixels, loss_of)
+            cpu = time.process_time() - c0
         if i:
             runs.append({"fwd": r["forward_s"] * scale, "bwd": r["backward_s"] * scale,
-                         "total": (r["forward_s"] + r["backward_s"]) * scale, "peak": mem.peak})
+                         "total": (r["forward_s"] + r["backward_s"]) * scale, "cpu": cpu * scale,
+                         "peak": mem.peak})
     torch.set_num_threads(saved_threads)
     return _summary(runs, r["pairs"] * scale)
 
 
 def _summary(runs: list[dict[str, float]], pairs: float) -> dict[str, float]:
-    med = {k: statistics.median(r[k] for r in runs) for k in ("fwd", "bwd", "total")}
+    med = {k: statistics.median(r[k] for r in runs) for k in ("fwd", "bwd", "total", "cpu")}
     med["peak_mb"] = max(r["peak"] for r in runs) / 2**20
     med["pairs"] = pairs
     med["runs"] = len(runs)
@@ -208,11 +214,11 @@ def _row(label: str, name: str, r: dict[str, float], dense_total: Optional[float
     ratio = f"{dense_total / r['total']:.0f}x" if dense_total and name != "dense" else ("1x" if name == "dense" else "-")
     rate = r["pairs"] / r["total"] / 1e6 if r["total"] > 0 else float("nan")
     return (f"| {label} | {name} | {r['fwd'] * 1e3:.0f} | {r['bwd'] * 1e3:.0f} | {r['total'] * 1e3:.0f} "
-            f"| {r['pairs'] / 1e6:.1f} | {rate:.1f} | {r['peak_mb']:.0f} | {ratio} | {note} |")
+            f"| {r['cpu'] * 1e3:.0f} | {r['pairs'] / 1e6:.1f} | {rate:.1f} | {r['peak_mb']:.0f} | {ratio} | {note} |")
 
 
-HEADER = ("| scene (J x N @ W x H) | backend | fwd ms | bwd ms | total ms | pairs (M) | Mpairs/s "
-          "| peak MB | speed-up vs dense | note |\n|---|---|---|---|---|---|---|---|---|---|")
+HEADER = ("| scene (J x N @ W x H) | backend | fwd ms | bwd ms | total ms | cpu ms | pairs (M) | Mpairs/s "
+          "| peak MB | speed-up vs dense | note |\n|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def run_table(scenes: list[tuple], backends: dict[str, Callable], use_dense: bool,

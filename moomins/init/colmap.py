@@ -37,7 +37,7 @@ import numpy as np
 
 from moomins.errors import BackendUnavailableError
 from moomins.init.features import InstanceFeatures
-from moomins.init.model import COLMAP_OFFSET, SfMModel, colmap_camera, from_reconstruction, quiet
+from moomins.init.model import COLMAP_OFFSET, SfMModel, colmap_camera, from_reconstruction
 
 
 def _pycolmap() -> Any:
@@ -46,7 +46,6 @@ def _pycolmap() -> Any:
     except ImportError:
         raise BackendUnavailableError("init=sfm needs pycolmap (pip install pycolmap); or use "
                                       "init=gt_noise on a scene with ground truth") from None
-    quiet(pycolmap)  # COLMAP's INFO lines would flood the run log
     return pycolmap
 
 

@@ -21,12 +21,6 @@ from moomins.init.features import InstanceFeatures
 COLMAP_OFFSET = 0.5
 
 
-def quiet(pycolmap) -> None:
-    """COLMAP logs every bundle adjustment at INFO level; keep warnings and errors only (the
-    mapper resets the level, so this is called before each solver call)."""
-    pycolmap.logging.minloglevel = 2
-
-
 @dataclass
 class SfMModel:
     """Registered instances, 3D points and their observations. P points, O observations.
@@ -185,7 +179,6 @@ def bundle_adjust(model: SfMModel, K: np.ndarray, width: int, height: int,
 
     if len(model.R) < 2 or model.num_points < 3:
         return model.copy()
-    quiet(pycolmap)
     reconstruction, image_id, point_ids = to_reconstruction(model, K, width, height, features)
     options = pycolmap.BundleAdjustmentOptions()
     options.refine_focal_length = False

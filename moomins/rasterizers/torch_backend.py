@@ -43,7 +43,7 @@ from moomins.registry import RASTERIZERS
 
 DEFAULT_TILE = 4
 DEFAULT_BLOCK = 16
-DEFAULT_MEMORY_BUDGET_MB = 16.0
+DEFAULT_MEMORY_BUDGET_MB = 32.0  # shared by the CPU workers: ~16 MB each on 2 threads
 # Per-pair buffers of a backward block (torch_composite's workspace: 19 planes + a 7-plane stack).
 _TEMPORARIES_PER_PAIR = 28
 

@@ -28,10 +28,11 @@ def test_a_bare_image_folder_runs_end_to_end_with_the_classical_segmenter(die_sc
     folder = _bare_folder(die_scene_dir, die_scene, tmp_path / "photo")
     cfg = compose_config([
         "data=folder", f"data.dir={folder}", "segmenter=classical", "init=sfm", "rasterizer=torch",
-        "trainer.max_steps=3", "trainer.enable_progress_bar=false", "model.surfels.count=200",
+        "trainer.max_steps=2", "trainer.enable_progress_bar=false", "model.surfels.count=200",
         "callbacks.mesh_eval.enabled=false", "callbacks.image_logging.enabled=false",
         "callbacks.adc.mode=off", "callbacks.instance_removal.enabled=false",
-        "init.features.tilt=1.0",  # the cheap variant: this test is about the wiring
+        # The cheap variant (no simulated views, one mapping run): this test is about the wiring.
+        "init.features.tilt=1.0", "init.mapper_runs=1",
     ])
     scene = load_scene(cfg.data)
     assert not scene.has_masks and scene.J == 0
@@ -44,6 +45,6 @@ def test_a_bare_image_folder_runs_end_to_end_with_the_classical_segmenter(die_sc
     metrics = json.loads((run / "metrics.json").read_text())
     entries = poses if isinstance(poses, list) else poses.get("instances", poses)
     assert len(entries) == scene.J
-    assert metrics["units"] == "sfm" and metrics["steps"] >= 3
+    assert metrics["units"] == "sfm" and metrics["steps"] >= 2
     assert np.isfinite([v for e in entries for v in e["cam_t_m2c"]]).all()
     assert summary is not None

@@ -57,7 +57,7 @@ def test_sfm_report_counts_stages_models_and_flips(sfm_die) -> None:
 
 def test_a_metric_prior_makes_the_run_metric(die_scene) -> None:
     # Cheap settings: the scale, not the accuracy, is under test here.
-    cfg = init_config("sfm", **{"metric_scale.plane_distance": 600.0, "features.tilt": 1.0})
+    cfg = init_config("sfm", **{"metric_scale.plane_distance": 600.0, "mapper_runs": 1})
     init = INITIALISERS.get("sfm")(die_scene, cfg, 0)
     assert init.units == "mm" and init.report["scale"]["prior"] == "plane_distance"
     registered = [s["how"] for s in init.report["status"]]

@@ -10,8 +10,9 @@ object frontally in one and inclined by ~60 degrees in another; SIFT does not ma
 that. Each crop is therefore also described in ``tilt_angles`` views stretched by ``tilt``
 along evenly spaced directions (the affine simulation of ASIFT), in which inclined faces look
 frontal; their keypoints are mapped back to the crop. Measured on a 40-die scene: pairs of
-instances with different faces up that share >= 10 correct matches went from 39 to 131, and
-all 40 dice registered (instead of 13 in the largest model). Keypoints of different views at
+instances with different faces up that share >= 10 correct matches went from 39 to 102 (4
+directions, the default; 131 with 6), and all 40 dice registered within 5 degrees instead of
+13 in the largest model. Keypoints of different views at
 one location (within ``duplicate_px``) share a representative index (``rep``), so that one
 location is one keypoint for the mapper.
 

@@ -130,28 +130,33 @@ def _sync(device: str) -> None:
 def time_backend(fn: Callable, scene: BenchScene, repeats: int, device: str) -> dict[str, float]:
     weights = _weights(scene)
     leaves = _leaves(scene)
-    runs = []
-    for i in range(repeats + 1):  # the first run warms up (allocator, caches, compiled code)
+
+    def step() -> tuple[float, float, float, float, float]:
         for leaf in leaves:
             leaf.grad = None
-        with PeakMemory(device) as mem:
-            _sync(device)
-            c0 = time.process_time()
-            t0 = time.perf_counter()
-            out = fn(*scene.args(), **scene.kwargs())
-            _sync(device)
-            t1 = time.perf_counter()
-            # The loss sum_k <output_k, weight_k> without its own ops: the weights are the
-            # outputs' gradients, so "bwd" times the rasterizer's backward only.
-            torch.autograd.backward([getattr(out, k) for k in weights], list(weights.values()))
-            _sync(device)
-            t2 = time.perf_counter()
-            c2 = time.process_time()
-        if i:
-            runs.append({"fwd": t1 - t0, "bwd": t2 - t1, "total": t2 - t0, "cpu": c2 - c0, "peak": mem.peak})
-        pairs = float(out.meta.get("n_pairs", float("nan")))
-        del out
-    return _summary(runs, pairs)
+        _sync(device)
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        out = fn(*scene.args(), **scene.kwargs())
+        _sync(device)
+        t1 = time.perf_counter()
+        # The loss sum_k <output_k, weight_k> without its own ops: the weights are the
+        # outputs' gradients, so "bwd" times the rasterizer's backward only.
+        torch.autograd.backward([getattr(out, k) for k in weights], list(weights.values()))
+        _sync(device)
+        t2 = time.perf_counter()
+        return t1 - t0, t2 - t1, t2 - t0, time.process_time() - c0, float(out.meta.get("n_pairs", float("nan")))
+
+    step()  # warm-up (allocator, caches, compiled code)
+    runs = []
+    for _ in range(repeats):
+        fwd, bwd, total, cpu, pairs = step()
+        runs.append({"fwd": fwd, "bwd": bwd, "total": total, "cpu": cpu})
+    # Peak memory in a separate, untimed run: the probe trims the heap first, which would make
+    # a timed run pay for faulting its buffers back in.
+    with PeakMemory(device) as mem:
+        step()
+    return _summary(runs, pairs, mem.peak)
 
 
 def time_dense(scene: BenchScene, repeats: int, device: str, slice_pixels: int,
@@ -172,24 +177,28 @@ def time_dense(scene: BenchScene, repeats: int, device: str, slice_pixels: int,
     saved_threads = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
-    for i in range(repeats + 1):
+
+    def step() -> tuple[dict[str, float], float]:
         for leaf in leaves:
             leaf.grad = None
-        with PeakMemory(device) as mem:
-            c0 = time.process_time()
-            r = dense_slice(*scene.args(), scene.background, scene.near, scene.far, pixels, loss_of)
-            cpu = time.process_time() - c0
-        if i:
-            runs.append({"fwd": r["forward_s"] * scale, "bwd": r["backward_s"] * scale,
-                         "total": (r["forward_s"] + r["backward_s"]) * scale, "cpu": cpu * scale,
-                         "peak": mem.peak})
+        c0 = time.process_time()
+        r = dense_slice(*scene.args(), scene.background, scene.near, scene.far, pixels, loss_of)
+        return r, time.process_time() - c0
+
+    step()  # warm-up
+    for _ in range(repeats):
+        r, cpu = step()
+        runs.append({"fwd": r["forward_s"] * scale, "bwd": r["backward_s"] * scale,
+                     "total": (r["forward_s"] + r["backward_s"]) * scale, "cpu": cpu * scale})
+    with PeakMemory(device) as mem:  # untimed, see time_backend
+        step()
     torch.set_num_threads(saved_threads)
-    return _summary(runs, r["pairs"] * scale)
+    return _summary(runs, r["pairs"] * scale, mem.peak)
 
 
-def _summary(runs: list[dict[str, float]], pairs: float) -> dict[str, float]:
+def _summary(runs: list[dict[str, float]], pairs: float, peak: float) -> dict[str, float]:
     med = {k: statistics.median(r[k] for r in runs) for k in ("fwd", "bwd", "total", "cpu")}
-    med["peak_mb"] = max(r["peak"] for r in runs) / 2**20
+    med["peak_mb"] = peak / 2**20
     med["pairs"] = pairs
     med["runs"] = len(runs)
     return med

@@ -132,7 +132,7 @@ class _ForwardContext:
         res, geo, block = self.res, self.geo, self.block
         dtype, device = geo.dtype, geo.device
         p = self.pix.dx.shape[0]
-        ws = self.pool.local("forward_ws", lambda: Workspace(self.ws_size, dtype, device))
+        ws = self.pool.cached(("forward", dtype, device), lambda: Workspace(self.ws_size, dtype, device))
         pos = torch.arange(c0, min(self.tiles.shape[0], c0 + self.chunk), device=device)
         st = {name: getattr(res, name).index_select(0, pos) for name in _STATE}
         t_run = torch.ones(pos.shape[0], p, dtype=dtype, device=device)
@@ -253,7 +253,7 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
         return torch.zeros(geo.shape[0], n_cols, dtype=dtype, device=device)
 
     def run_chunk(blocks: list[Block]) -> None:
-        ws = pool.local("backward_ws", lambda: Workspace(largest * block * p, dtype, device))
+        ws = pool.cached(("backward", dtype, device), lambda: Workspace(largest * block * p, dtype, device))
         grad = pool.local("grads", accumulator)
         for pos, start, t_start in reversed(blocks):
             _backward_block(pos, start, t_start, ws, grad)

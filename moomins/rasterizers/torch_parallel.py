@@ -22,9 +22,29 @@ T = TypeVar("T")
 R = TypeVar("R")
 
 
+_POOL_LOCK = threading.Lock()
+_POOLS: dict[int, ThreadPoolExecutor] = {}  # one per worker count: threads persist across calls
+_CACHED: dict[tuple, Any] = {}  # per (thread, key): objects kept across calls (workspaces)
+
+
+def _executor(workers: int) -> ThreadPoolExecutor:
+    with _POOL_LOCK:
+        pool = _POOLS.get(workers)
+        if pool is None:
+            pool = _POOLS[workers] = ThreadPoolExecutor(workers, thread_name_prefix="moomins-raster")
+        return pool
+
+
+def clear_cached() -> None:
+    """Drop the objects kept across calls (the workspaces), e.g. to return their memory."""
+    with _POOL_LOCK:
+        _CACHED.clear()
+
+
 class ChunkWorkers:
     """``with ChunkWorkers(device) as pool: pool.map(fn, items)``; ``pool.local(key, make)`` gives
-    each worker thread its own object (workspace, gradient accumulators).
+    each worker thread its own object for this call (gradient accumulators), ``pool.cached(key,
+    make)`` one kept across calls (workspaces: re-faulting fresh pages every step is slow here).
 
     workers: torch.get_num_threads() on CPU (set ``torch.set_num_threads`` to choose), 1 on CUDA.
     While inside, on CPU, torch's intra-op thread count is 1 whatever the worker count
@@ -44,13 +64,11 @@ class ChunkWorkers:
             self._saved = torch.get_num_threads()
             torch.set_num_threads(1)
         if self.workers > 1:
-            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="moomins-raster")
+            self._pool = _executor(self.workers)
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True)
-            self._pool = None
+        self._pool = None
         if self._saved is not None:
             torch.set_num_threads(self._saved)
             self._saved = None
@@ -77,6 +95,15 @@ class ChunkWorkers:
                 value = self._locals.setdefault(ident, make())
         return value
 
+    def cached(self, key: tuple, make: Callable[[], T]) -> T:
+        """This thread's object under ``key``, kept across calls (made on first use)."""
+        ident = (threading.get_ident(),) + key
+        value = _CACHED.get(ident)
+        if value is None:
+            with _POOL_LOCK:
+                value = _CACHED.setdefault(ident, make())
+        return value
+
     def all_locals(self, key: str) -> list[Any]:
         """Every worker's object under ``key`` (to combine after a map)."""
         return [value for (_, k), value in self._locals.items() if k == key]
@@ -91,9 +118,11 @@ class IntraOpGate:
     shared projection) with one intra-op thread, for the reason in the module docstring.
 
     ``outputs`` wraps tensors in an identity whose backward opens the gate (1 thread); ``inputs``
-    wraps tensors in an identity whose backward closes it once every wrapped input has passed;
-    ``watch(leaf)`` closes it when that leaf's gradient is computed (``means2d``: a leaf of the
-    projection, so a backward that asks only for it never reaches the inputs). Open gates nest
+    wraps tensors in an identity whose backward counts down, and ``watch(leaf)`` counts a leaf of
+    the projection (``means2d``) the same way; the gate closes when all have passed, or at the
+    latest when the backward pass ends (a backward asking only for means2d never reaches the
+    inputs). Closing early would run the rest of the projection's backward on several intra-op
+    threads, which under load costs milliseconds per tiny op. Open gates nest
     process-wide and the thread count is restored when the last closes; this is defensive (the
     autograd engine finishes one render's projection before the next one's, so gates of several
     renders in one loss do not interleave in practice). Only the thread count is touched.
@@ -124,7 +153,8 @@ class IntraOpGate:
 
     def watch(self, leaf: torch.Tensor) -> None:
         if self.active and leaf.requires_grad:
-            leaf.register_hook(lambda grad: self._restore(force=True))
+            self._pending += 1
+            leaf.register_hook(lambda grad: self._restore())
 
     def _single(self) -> None:
         with self._lock:
@@ -132,6 +162,9 @@ class IntraOpGate:
                 return
             self._open = True
             self._remaining = self._pending
+        # Safety net: a backward that never reaches some gated input (autograd.grad for means2d
+        # only) closes the gate when the whole backward pass ends.
+        torch.autograd.Variable._execution_engine.queue_callback(lambda: self._restore(force=True))
         with _GATE_LOCK:
             if _GATE_STATE["depth"] == 0:
                 _GATE_STATE["saved"] = torch.get_num_threads()
@@ -176,4 +209,4 @@ class _Restore(torch.autograd.Function):
         return grad, None
 
 
-__all__ = ["ChunkWorkers", "IntraOpGate"]
+__all__ = ["ChunkWorkers", "IntraOpGate", "clear_cached"]

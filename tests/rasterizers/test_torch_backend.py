@@ -284,7 +284,9 @@ def test_working_memory_is_set_by_the_budget_not_the_image(monkeypatch: pytest.M
     """The per-pair buffers (the workspaces) stay within memory_budget_mb at any image size;
     a bigger image only means more chunks."""
     from moomins.rasterizers import torch_pairs
+    from moomins.rasterizers.torch_parallel import clear_cached
 
+    clear_cached()  # workspaces kept from earlier calls hold their (larger) budgets
     peaks: list[int] = []
     live: dict[int, object] = {}  # the workspaces of one pass (forward, or backward), all workers
     original = torch_pairs.Workspace.get
@@ -311,6 +313,7 @@ def test_working_memory_is_set_by_the_budget_not_the_image(monkeypatch: pytest.M
             assert out.meta["n_pairs"] * 8 * 20 > 20 * budget_mb * 2**20  # they would not have fit
         peaks.clear()
         live.clear()
+    clear_cached()
 
 
 def test_thread_count_is_restored_after_forward_and_backward() -> None:

@@ -307,7 +307,9 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
         torch.sub(dz, dz3, out=stack[6])
         e = ent.ids.numel()
         # Per-entry sums over the tile's pixels of (.), (.) dx, (.) dy: (7, 3, e), rows contiguous.
-        sums = torch.matmul(pix.basis.T, stack.view(7, e, p).transpose(1, 2))
+        # (7, e, P) @ (P, 3), then the small result transposed: the transposed-operand form of
+        # this matmul is several times slower.
+        sums = torch.matmul(stack.view(7, e, p), pix.basis).transpose(1, 2).contiguous()
         s1 = sums[:, 2]
         x0c, y0c = ent.x0c.reshape(-1), ent.y0c.reshape(-1)
         sx = torch.addcmul(sums[:4, 0], x0c, s1[:4])  # sums of (.) * (x - c_x), planes 0..3
@@ -326,7 +328,7 @@ def composite_backward(geo: Tensor, vals: Tensor, bins: TileBins, schedule: Sche
         d[10] = s1[6]
         d[11] = s1[5]
         d[N_GEO:] = torch.bmm(w, gfn).view(e, -1).T  # d vals: sum_p w gF
-        grad.index_add_(0, ent.ids.view(-1), d.T)
+        grad.index_add_(0, ent.ids.view(-1), d.T.contiguous())
 
     pool.map(run_chunk, schedule.chunks)
     parts = pool.all_locals("grads")

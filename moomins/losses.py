@@ -63,7 +63,44 @@ def photometric_loss(est: Tensor, ref: Tensor, lam: float = SSIM_LAMBDA) -> Tens
     return (1.0 - lam) * l1_loss(est, ref) + lam * (1.0 - ssim_map(est, ref).mean())
 
 
-def mask_bce_loss(alpha: Tensor, m_a_kept: Tensor, eps: float = BCE_EPS) -> Tensor:
+def gaussian_blur(image: Tensor, sigma_px: float) -> Tensor:
+    """(H, W, C) image blurred by a separable Gaussian of ``sigma_px`` (zero padding, renormalised
+    at the border so that a constant image stays constant)."""
+    if sigma_px <= 0:
+        return image
+    radius = max(1, int(round(3.0 * sigma_px)))
+    x = torch.arange(-radius, radius + 1, dtype=image.dtype, device=image.device)
+    kernel = torch.exp(-0.5 * (x / sigma_px) ** 2)
+    kernel = kernel / kernel.sum()
+    channels = image.shape[-1]
+    planes = image.permute(2, 0, 1)[None]  # (1, C, H, W)
+    ones = torch.ones_like(planes[:, :1])
+
+    def separable(t: Tensor) -> Tensor:
+        c = t.shape[1]
+        t = F.conv2d(t, kernel.view(1, 1, 1, -1).expand(c, 1, 1, -1), padding=(0, radius), groups=c)
+        return F.conv2d(t, kernel.view(1, 1, -1, 1).expand(c, 1, -1, 1), padding=(radius, 0), groups=c)
+
+    blurred = separable(planes) / separable(ones)
+    return blurred[0].permute(1, 2, 0).reshape(image.shape[:-1] + (channels,))
+
+
+def coarse_to_fine_sigma(step: int, sigma_start_px: float, until_step: int) -> float:
+    """Blur of the coarse-to-fine schedule at ``step``: linear from sigma_start_px to 0 at until_step.
+
+    Not in the paper. Initial translations off by a good fraction of an object (the XYZ protocol's
+    30 mm, the demo's 5 % of the camera distance) leave rendered and photographed instances
+    barely overlapping, and sharp textures then give pose gradients that point anywhere.
+    Comparing blurred images and masks first widens the basin (the classical coarse-to-fine of
+    image registration); the blur is gone long before the end, so the optimum is unchanged.
+    """
+    if until_step <= 0 or step >= until_step:
+        return 0.0
+    return float(sigma_start_px) * (1.0 - step / until_step)
+
+
+def mask_bce_loss(alpha: Tensor, m_a_kept: Tensor, eps: float = BCE_EPS,
+                  ignore: Optional[Tensor] = None) -> Tensor:
     """L_m = −mean(M_a,kept log α + (1 − M_a,kept) log(1 − α)), Eq. (background loss), MooMIns Sec. 4.4.
 
     The rendered opacity α is M_a,kept^est of the paper. α is clamped to [eps, 1 − eps] so that a
@@ -72,13 +109,19 @@ def mask_bce_loss(alpha: Tensor, m_a_kept: Tensor, eps: float = BCE_EPS) -> Tens
     Args:
         alpha: (H, W, 1) or (H, W) rendered opacity.
         m_a_kept: (H, W) (or (H, W, 1)) amodal masks of the kept instances, in {0, 1}.
+        ignore: optional (H, W) {0, 1}: pixels left out (the mask-boundary band of
+            ``masking.boundary_band``); the mean still runs over all pixels so that β keeps
+            its meaning.
 
     Returns:
         a scalar.
     """
     a = alpha.reshape(m_a_kept.shape[:2]).clamp(eps, 1.0 - eps)
     m = m_a_kept.reshape(a.shape).to(a.dtype)
-    return -(m * torch.log(a) + (1.0 - m) * torch.log1p(-a)).mean()
+    bce = -(m * torch.log(a) + (1.0 - m) * torch.log1p(-a))
+    if ignore is not None:
+        bce = bce * (1.0 - ignore.reshape(a.shape).to(a.dtype))
+    return bce.mean()
 
 
 def _pixel_rays(K: Tensor, height: int, width: int) -> Tensor:

@@ -75,6 +75,25 @@ def aggregate_masks(visible: Tensor, amodal: Tensor, kept: Tensor) -> dict[str, 
     }
 
 
+def boundary_band(mask: Tensor, width_px: int) -> Tensor:
+    """(H, W) float: 1 on pixels within ``width_px`` of the mask's boundary (both sides), else 0.
+
+    Not in the paper: a binary mask samples a continuous silhouette at pixel centres, and the
+    rendered alpha of splats is spread by about a pixel (each surfel's own extent, and the 2DGS
+    low-pass filter that keeps every splat at least ~1 px wide). On objects a few tens of pixels
+    across, asking alpha to be exactly 1 / 0 on the pixels next to the boundary biases the poses
+    (silhouettes ~1 px too large are "fixed" by moving instances away from the camera). The
+    mask loss therefore ignores this band; 0 disables it.
+    """
+    m = mask.reshape(mask.shape[-2:] if mask.dim() == 2 else mask.shape[:2]).float()
+    if width_px <= 0:
+        return torch.zeros_like(m)
+    k = 2 * int(width_px) + 1
+    grown = torch.nn.functional.max_pool2d(m[None, None], k, stride=1, padding=width_px)[0, 0]
+    shrunk = -torch.nn.functional.max_pool2d(-m[None, None], k, stride=1, padding=width_px)[0, 0]
+    return grown - shrunk
+
+
 def masked_reference(image: Tensor, m_v_kept: Tensor, background: Tensor) -> Tensor:
     """I_ref,mask = I_ref ⊙ M_v,kept + bg ⊙ (1 − M_v,kept), Eq. (1) of MooMIns Sec. 4.4 with its background.
 

@@ -66,8 +66,16 @@ def build_surfels(init: Initialisation, model_cfg: DictConfig, channels: int, se
     raise ConfigError(f"unknown initial geometry {init.geometry!r} (expected sphere or points)")
 
 
-def system_config(model_cfg: DictConfig, max_steps: int, seed: int) -> SystemConfig:
+def typical_instance_size_px(scene: MultiInstanceScene) -> float:
+    """Median sqrt(visible area) of the instances: how big an object looks in the image."""
+    if scene.J == 0:
+        return 0.0
+    return float(np.median(np.sqrt(scene.visible_masks.reshape(scene.J, -1).sum(1))))
+
+
+def system_config(model_cfg: DictConfig, max_steps: int, seed: int, object_px: float = 0.0) -> SystemConfig:
     scale = schedule_scale(model_cfg, max_steps)
+    blur_px = float(model_cfg.coarse_to_fine.sigma_rel) * object_px
     return SystemConfig(
         max_steps=max_steps,
         gaussian_dropout=float(model_cfg.gaussian_dropout),
@@ -76,6 +84,11 @@ def system_config(model_cfg: DictConfig, max_steps: int, seed: int) -> SystemCon
         loss_weights={k: float(v) for k, v in model_cfg.loss.weights.items()},
         loss_start={k: int(round(v * scale)) for k, v in model_cfg.loss.start.items()},
         normal_depth=str(model_cfg.normal_depth),
+        pose_freeze_steps=int(round(model_cfg.get("pose_freeze_fraction", 0.0) * max_steps)),
+        blur_start_px=float(blur_px),
+        blur_until_step=int(round(float(model_cfg.coarse_to_fine.until_fraction) * max_steps)),
+        coarse_translation_only=bool(model_cfg.coarse_to_fine.get("translation_only", False)),
+        alternate_every=int(model_cfg.get("alternate_every", 0)),
         lr=LearningRates(**{k: float(v) for k, v in model_cfg.lr.items()}),
         seed=seed,
     )
@@ -86,13 +99,18 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
     seed = int(cfg.seed)
     surfels = build_surfels(init, cfg.model, scene.channels, seed)
     poses = InstancePoses(torch.as_tensor(init.R).float(), torch.as_tensor(init.t).float())
+    paint = None
+    if str(cfg.model.surfels.get("albedo_init", "constant")) == "project" or \
+            str(cfg.model.surfels.get("geometry", "init")) == "hull":
+        paint = _albedo_painter(scene)
+        paint(surfels, poses)
     illumination = Illumination(**OmegaConf.to_container(cfg.model.illumination, resolve=True))
     with torch.no_grad():
         R, t = poses.matrices()
         placed = compose_instances(surfels.activated(), R, t, torch.arange(poses.J))
         generator = torch.Generator().manual_seed(seed + 5)
         illumination.reset_probe_positions(placed.means.min(0).values, placed.means.max(0).values, generator)
-    return MooMInsSystem(
+    system = MooMInsSystem(
         surfels=surfels,
         poses=poses,
         illumination=illumination,
@@ -100,8 +118,65 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
         width=scene.width,
         height=scene.height,
         rasterizer=resolve_backend_name(str(cfg.rasterizer.name)),
-        config=system_config(cfg.model, int(cfg.trainer.max_steps), seed),
+        config=system_config(cfg.model, int(cfg.trainer.max_steps), seed, typical_instance_size_px(scene)),
     )
+    if str(cfg.model.surfels.get("geometry", "init")) == "hull":
+        system.coarse_end_hooks.append(_hull_builder(scene, cfg.model.surfels, seed))
+    if paint is not None:
+        system.coarse_end_hooks.append(lambda s: paint(s.surfels, s.poses))
+    return system
+
+
+def _hull_builder(scene: MultiInstanceScene, surfel_cfg: DictConfig, seed: int):  # noqa: ANN202
+    """callable(system): replace the canonical surfels by surfels on the visual hull."""
+    from moomins.init.hull import carve_visual_hull, surfels_on_mesh
+    from moomins.models.initialisers import point_cloud_surfels
+    from moomins.models.optim_ops import replace_all
+
+    masks = torch.from_numpy(scene.amodal_masks)
+    K = torch.as_tensor(scene.K).float()
+
+    def build(system: MooMInsSystem) -> None:
+        with torch.no_grad():
+            R, t = system.poses.matrices()
+            active = system.poses.active.cpu()
+            means = system.surfels.params["means"].detach().cpu()
+            center = means.mean(0)
+            half = 1.3 * float((means - center).norm(dim=-1).max())
+            hull = carve_visual_hull(R[active].cpu(), t[active].cpu(), K, masks[active], center, half,
+                                     resolution=int(surfel_cfg.get("hull_resolution", 64)),
+                                     min_fraction=float(surfel_cfg.get("hull_min_fraction", 0.85)))
+            points, normals = surfels_on_mesh(hull.mesh, int(surfel_cfg.count), seed)
+            fresh = point_cloud_surfels(points, None, channels=system.surfels.channels,
+                                        opacity=float(surfel_cfg.get("hull_opacity", 0.5)),
+                                        roughness=float(surfel_cfg.roughness), seed=seed)
+            from moomins.models.initialisers import frames_with_normal
+
+            tensors = {k: v.detach().clone() for k, v in fresh.params.items()}
+            tensors["quats"] = frames_with_normal(torch.as_tensor(normals, dtype=torch.float32))
+            replace_all(system.surfels, system.optimizer_torch(), tensors)
+            system.extent = system.surfels.radius()
+        log.info("geometry carved from %d silhouettes: %d surfels on a hull of %d vertices (voxel %.3g)",
+                 hull.views, system.surfels.n, len(hull.mesh.vertices), hull.voxel_size)
+
+    return build
+
+
+def _albedo_painter(scene: MultiInstanceScene):  # noqa: ANN202
+    """callable(surfels, poses): paint the albedo from the photo through the current poses."""
+    from moomins.models.initialisers import project_albedo
+
+    image, masks = torch.from_numpy(scene.image).float(), torch.from_numpy(scene.visible_masks)
+    K = torch.as_tensor(scene.K).float()
+
+    def paint(surfels: CanonicalSurfels, poses: InstancePoses) -> None:
+        with torch.no_grad():
+            R, t = poses.matrices()
+            active = poses.active
+            count = project_albedo(surfels, R[active].cpu(), t[active].cpu(), K, image, masks[active.cpu()])
+        log.info("albedo painted from the photo through the current poses: %d of %d surfels", count, surfels.n)
+
+    return paint
 
 
 def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path) -> dict[str, Any]:
@@ -121,6 +196,7 @@ def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path) -> di
     datamodule = MultiInstanceDataModule(
         scene, steps=int(cfg.trainer.max_steps), instance_dropout=float(cfg.model.instance_dropout),
         background=str(cfg.model.background), seed=int(cfg.seed), active=lambda: system.poses.active,
+        mask_band_px=int(cfg.model.get("mask_band_px", 0)),
     )
     callbacks = build_callbacks(cfg, scene, init, out_dir)
     trainer = L.Trainer(

@@ -7,12 +7,25 @@ schedule_scale: auto       # auto | a number
 surfels:
   count: 2000              # surfels of a sphere initialisation
   albedo: 0.2              # Spherical Voronoi's initial raw albedo (sphere initialisation)
+  albedo_init: constant    # constant (the value above) | project (photo colours through the initial poses)
+  geometry: init           # init (the initialiser's: sphere / points) | hull (carved from the masks
+                           # when the coarse phase ends; needs coarse_to_fine.translation_only)
+  hull_resolution: 64
+  hull_min_fraction: 0.85  # a voxel stays where this fraction of the instances sees it in their mask
+  hull_opacity: 0.5
   opacity: 0.1             # 2DGS's initial opacity
   roughness: 0.5
 
 instance_dropout: 0.6      # r_j
 gaussian_dropout: 0.3      # r_i
 background: random         # random | black | white
+pose_freeze_fraction: 0.0  # poses held fixed for this fraction of the run, after the coarse phase (0: the paper)
+mask_band_px: 1            # L_m ignores this many px on both sides of mask boundaries (0: the paper)
+coarse_to_fine:            # blur images and masks at first (0: the paper); see losses.coarse_to_fine_sigma
+  sigma_rel: 0.15          # initial blur = this x the typical instance size in pixels
+  until_fraction: 0.3      # ... gone at this fraction of the run
+  translation_only: false  # while blurred, only translations move (then the albedo is re-painted
+                           # when surfels.albedo_init=project)
 diffuse_warmup_steps: 700  # Spherical Voronoi: diffuse only at first
 normal_depth: median       # the depth L_n differentiates (2DGS uses median for objects)
 

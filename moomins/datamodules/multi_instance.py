@@ -17,7 +17,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset
 
 from moomins.errors import ConfigError
-from moomins.masking import aggregate_masks, masked_reference
+from moomins.masking import aggregate_masks, boundary_band, masked_reference
 from moomins.scene import MultiInstanceScene
 
 
@@ -63,7 +63,9 @@ class InstanceDropoutDataset(Dataset):
         background: str = "random",
         seed: int = 0,
         active: Optional[Callable[[], Tensor]] = None,
+        mask_band_px: int = 0,
     ) -> None:
+        self.mask_band_px = int(mask_band_px)
         self.image = torch.from_numpy(np.ascontiguousarray(scene.image)).float()
         self.visible = torch.from_numpy(np.ascontiguousarray(scene.visible_masks))
         self.amodal = torch.from_numpy(np.ascontiguousarray(scene.amodal_masks))
@@ -94,6 +96,7 @@ class InstanceDropoutDataset(Dataset):
             "kept_index": torch.nonzero(kept, as_tuple=False).squeeze(1),
             "background": bg,
             "target": target,
+            "m_a_band": boundary_band(masks["m_a_kept"], self.mask_band_px),
             **masks,
         }
 
@@ -109,10 +112,12 @@ class MultiInstanceDataModule(L.LightningDataModule):
         background: str = "random",
         seed: int = 0,
         active: Optional[Callable[[], Tensor]] = None,
+        mask_band_px: int = 0,
     ) -> None:
         super().__init__()
         self.scene = scene
-        self.dataset = InstanceDropoutDataset(scene, steps, instance_dropout, background, seed, active)
+        self.dataset = InstanceDropoutDataset(scene, steps, instance_dropout, background, seed, active,
+                                              mask_band_px)
 
     def train_dataloader(self) -> DataLoader:
         return DataLoader(self.dataset, batch_size=None, shuffle=False, num_workers=0)

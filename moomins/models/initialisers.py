@@ -120,3 +120,48 @@ def point_cloud_surfels(
     quats = quats / quats.norm(dim=-1, keepdim=True)
     scale = torch.from_numpy(nearest_neighbour_scale(points)).float()
     return _surfels(torch.from_numpy(points).float(), quats, scale, albedo, opacity, roughness)
+
+
+def project_albedo(
+    surfels: CanonicalSurfels,
+    R: Tensor,
+    t: Tensor,
+    K: Tensor,
+    image: Tensor,
+    visible_masks: Tensor,
+) -> int:
+    """Set each surfel's albedo to the mean photo colour where the initial poses place it.
+
+    Not in the paper: with a sphere (or any) initial geometry and a uniform albedo, rotations
+    get no photometric signal until the optimisation has painted a texture, and Adam's steps
+    of ~lr per parameter make the poses drift meanwhile. Painting the texture first from the
+    initial poses — surfel i of instance j lands at pixel π(R_j p_i + t_j); it counts where its
+    normal faces the camera and the pixel lies in instance j's visible mask — starts the run
+    with a texture that is already as sharp as the pose noise allows.
+
+    R (J,3,3), t (J,3), K (3,3), image (H,W,C), visible_masks (J,H,W) bool. Returns how many
+    surfels received a colour (the others keep theirs).
+    """
+    from moomins.geometry import quaternion_to_matrix
+
+    with torch.no_grad():
+        a = surfels.activated()
+        H, W, C = image.shape
+        points = torch.einsum("jab,nb->jna", R, a.means) + t[:, None, :]  # (J,N,3)
+        normals = torch.einsum("jab,nb->jna", R, quaternion_to_matrix(a.quats)[:, :, 2])
+        facing = (normals * points).sum(-1) < 0
+        pix = points @ K.T
+        uv = pix[..., :2] / pix[..., 2:3].clamp_min(1e-9)
+        u, v = uv[..., 0].round().long(), uv[..., 1].round().long()
+        inside = (u >= 0) & (u < W) & (v >= 0) & (v < H) & (points[..., 2] > 0)
+        u, v = u.clamp(0, W - 1), v.clamp(0, H - 1)
+        J = points.shape[0]
+        in_mask = visible_masks[torch.arange(J)[:, None], v, u] & inside & facing  # (J,N)
+        colours = image[v, u]  # (J,N,C)
+        weight = in_mask.float()
+        count = weight.sum(0)
+        seen = count > 0
+        mean = (colours * weight[..., None]).sum(0) / count.clamp_min(1.0)[:, None]
+        albedo = surfels.params["albedo"]
+        albedo[seen] = mean[seen].to(albedo.dtype)
+        return int(seen.sum())

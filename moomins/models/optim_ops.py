@@ -106,6 +106,13 @@ def _apply(
         optimizer.state[new] = moved
 
 
+def replace_all(surfels: CanonicalSurfels, optimizer: Optional[torch.optim.Optimizer],
+                tensors: dict[str, Tensor]) -> None:
+    """Swap in a whole new set of surfels (e.g. a new initial geometry); moments restart at zero."""
+    keep = torch.zeros(surfels.n, dtype=torch.bool, device=surfels.params["means"].device)
+    _apply(surfels, optimizer, keep, tensors)
+
+
 def duplicate(surfels: CanonicalSurfels, optimizer: Optional[torch.optim.Optimizer], mask: Tensor) -> None:
     """Clone the surfels where ``mask`` (N,) is True: exact copies appended at the end (3DGS clone).
 

@@ -21,7 +21,9 @@ import torch
 from torch import Tensor
 
 from moomins.losses import (
+    coarse_to_fine_sigma,
     distortion_loss,
+    gaussian_blur,
     mask_bce_loss,
     normal_consistency_loss,
     photometric_loss,
@@ -70,6 +72,12 @@ class SystemConfig:
     loss_weights: dict = field(default_factory=lambda: {"mask": 1.0, "normal": 0.05, "distortion": 1000.0})
     loss_start: dict = field(default_factory=lambda: {"mask": 0, "normal": 7000, "distortion": 3000})
     normal_depth: str = "median"  # which rendered depth L_n differentiates
+    pose_freeze_steps: int = 0  # after the coarse phase, poses held fixed while the object forms
+    blur_start_px: float = 0.0  # coarse-to-fine: initial blur of images and masks (pixels)
+    blur_until_step: int = 0  # ... decaying linearly to none at this step
+    coarse_translation_only: bool = False  # while blurred, only translations move
+    alternate_every: int = 0  # after the coarse phase: blocks of this many steps alternate
+    # between "object only" and "poses only" (0: everything together, as the paper)
     lr: LearningRates = field(default_factory=LearningRates)
     seed: int = 0
 
@@ -117,6 +125,8 @@ class MooMInsSystem(L.LightningModule):
         self.extent = surfels.radius()
         self._dropout_generator = torch.Generator().manual_seed(self.config.seed + 17)
         self.last_render: dict[str, Any] = {}
+        # callables(system) run when the coarse phase ends (re-carve the geometry, re-paint).
+        self.coarse_end_hooks: list[Any] = []
 
     # ----------------------------------------------------------------------------- rendering
     def compose(self, kept_index: Tensor, dropout: bool) -> ComposedScene:
@@ -153,6 +163,12 @@ class MooMInsSystem(L.LightningModule):
         cfg = self.config
         step = int(self.global_step)
         self._apply_lr_schedule(step)
+        if step == (cfg.blur_until_step if cfg.coarse_translation_only else 0):
+            # The coarse phase moved the instances: whatever was derived from the initial poses
+            # (a carved geometry, a painted texture) is derived again from the new ones. Without
+            # a translation-only phase that happens once, before the first step.
+            for hook in self.coarse_end_hooks:
+                hook(self)
         rendered = self.render(batch["kept_index"], dropout=True,
                                diffuse_only=step < cfg.diffuse_warmup_steps)
         out: RasterOutput = rendered["raster"]
@@ -160,11 +176,16 @@ class MooMInsSystem(L.LightningModule):
         # step's background; the target (Eq. 1) comes masked from the datamodule.
         estimate = masked_render(rendered["c_pre"], out.alpha, batch["m_diff_kept"], batch["m_v_drop"],
                                  batch["background"])
+        target, alpha, m_a_kept, band = batch["target"], out.alpha, batch["m_a_kept"], batch.get("m_a_band")
+        sigma = coarse_to_fine_sigma(step, cfg.blur_start_px, cfg.blur_until_step)
+        if sigma > 0.0:
+            estimate, target, alpha = gaussian_blur(estimate, sigma), gaussian_blur(target, sigma), gaussian_blur(alpha, sigma)
+            m_a_kept, band = gaussian_blur(m_a_kept[..., None], sigma)[..., 0], None
         depth_for_normals = out.median_depth if cfg.normal_depth == "median" else out.depth
         # Terms before their start step are not computed at all (the normal term is not cheap).
         compute = {
-            "photometric": lambda: photometric_loss(estimate, batch["target"], cfg.lambda_ssim),
-            "mask": lambda: mask_bce_loss(out.alpha, batch["m_a_kept"]),
+            "photometric": lambda: photometric_loss(estimate, target, cfg.lambda_ssim),
+            "mask": lambda: mask_bce_loss(alpha, m_a_kept, ignore=band),
             "normal": lambda: normal_consistency_loss(out.normal, depth_for_normals, out.alpha, self.K),
             "distortion": lambda: distortion_loss(out.distortion),
         }
@@ -189,6 +210,7 @@ class MooMInsSystem(L.LightningModule):
         for name, value in weighted.items():
             self.log(f"loss/{name}", value.detach())
         self.log("surfels", float(self.surfels.n), prog_bar=True)
+        self.log("blur_px", sigma)
         self.log("instances_active", float(self.poses.active.sum()))
         return loss.detach()
 
@@ -215,11 +237,32 @@ class MooMInsSystem(L.LightningModule):
             "pose_rotation": (lr.pose_rotation, lr.pose_rotation_final),
             "pose_translation": (lr.pose_translation, lr.pose_translation_final),
         }
-        for group in self.optimizers().optimizer.param_groups:
+        coarse = self.config.coarse_translation_only and step < self.config.blur_until_step
+        object_start = self.config.blur_until_step if self.config.coarse_translation_only else 0
+        frozen = object_start <= step < object_start + self.config.pose_freeze_steps
+        for group in self.optimizer_torch().param_groups:
+            group.setdefault("initial_lr", group["lr"])
             if group["name"] in schedules:
                 group["lr"] = exponential_lr(*schedules[group["name"]], step, total)
+            else:
+                group["lr"] = group["initial_lr"]
+            if frozen and group["name"].startswith("pose_"):
+                group["lr"] = 0.0
+            # The coarse phase aligns positions on blurred images and masks: rotations and the
+            # object would only learn the blur.
+            if coarse and group["name"] != "pose_translation":
+                group["lr"] = 0.0
+            if not coarse and self.config.alternate_every > 0 and not frozen:
+                block = (step - object_start) // self.config.alternate_every
+                poses_turn = block % 2 == 1
+                if group["name"].startswith("pose_") != poses_turn:
+                    group["lr"] = 0.0
+
+    def optimizer_torch(self) -> torch.optim.Optimizer:
+        """The torch optimizer itself (Lightning wraps it)."""
+        optimizer = self.optimizers()
+        return getattr(optimizer, "optimizer", optimizer)
 
     def surfel_optimizer(self) -> torch.optim.Optimizer:
         """The torch optimizer (for density control's parameter surgery)."""
-        optimizer = self.optimizers()
-        return getattr(optimizer, "optimizer", optimizer)
+        return self.optimizer_torch()

@@ -70,7 +70,9 @@ def _events(run_dir: Path, tag: str) -> list[float]:
 
 def test_fit_lowers_the_loss_and_writes_every_output(tiny_die_scene_dir: Path, tmp_path: Path) -> None:
     cfg = _cfg(tiny_die_scene_dir, 30, "trainer.log_every_n_steps=1", "model.gaussian_dropout=0.0",
-               "model.instance_dropout=0.0", "model.background=black")
+               "model.instance_dropout=0.0", "model.background=black",
+               # a fixed target: the coarse-to-fine blur would raise the loss as it fades
+               "model.coarse_to_fine.sigma_rel=0")
     scene = load_scene(cfg.data)
     summary = train_scene(cfg, scene, tmp_path)
     for name in ("poses.json", "canonical.ply", "metrics.json", "renders/render.png", "renders/overlay.png"):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import lightning as L
 import numpy as np
@@ -84,11 +84,10 @@ def system_config(model_cfg: DictConfig, max_steps: int, seed: int, object_px: f
         loss_weights={k: float(v) for k, v in model_cfg.loss.weights.items()},
         loss_start={k: int(round(v * scale)) for k, v in model_cfg.loss.start.items()},
         normal_depth=str(model_cfg.normal_depth),
-        pose_freeze_steps=int(round(model_cfg.get("pose_freeze_fraction", 0.0) * max_steps)),
+        shape_start_step=int(round(float(model_cfg.get("shape_start_fraction", 0.0)) * max_steps)),
         blur_start_px=float(blur_px),
         blur_until_step=int(round(float(model_cfg.coarse_to_fine.until_fraction) * max_steps)),
         coarse_translation_only=bool(model_cfg.coarse_to_fine.get("translation_only", False)),
-        alternate_every=int(model_cfg.get("alternate_every", 0)),
         lr=LearningRates(**{k: float(v) for k, v in model_cfg.lr.items()}),
         seed=seed,
     )
@@ -179,8 +178,13 @@ def _albedo_painter(scene: MultiInstanceScene):  # noqa: ANN202
     return paint
 
 
-def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path) -> dict[str, Any]:
-    """Initialise, optimise for ``trainer.max_steps`` steps and write the run outputs to out_dir."""
+def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path,
+                reference: Optional[MultiInstanceScene] = None) -> dict[str, Any]:
+    """Initialise, optimise for ``trainer.max_steps`` steps and write the run outputs to out_dir.
+
+    ``reference``: the scene with ground truth when ``scene``'s masks came from a segmenter;
+    the evaluation matches the instances to its GT ones by mask IoU.
+    """
     from moomins.callbacks import build_callbacks
 
     out_dir = Path(out_dir)
@@ -198,7 +202,7 @@ def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path) -> di
         background=str(cfg.model.background), seed=int(cfg.seed), active=lambda: system.poses.active,
         mask_band_px=int(cfg.model.get("mask_band_px", 0)),
     )
-    callbacks = build_callbacks(cfg, scene, init, out_dir)
+    callbacks = build_callbacks(cfg, scene, init, out_dir, reference=reference)
     trainer = L.Trainer(
         max_steps=int(cfg.trainer.max_steps),
         accelerator=str(cfg.trainer.get("accelerator", "auto")),

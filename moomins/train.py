@@ -14,8 +14,13 @@ with one ``error:`` line naming the file or option and exit code 2, never a trac
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from pathlib import Path
+
+# OpenMP threads that spin while waiting steal the cores that the rasterizer's own worker
+# threads need (measured: steps up to 2x slower on 2 cores under load). Must precede torch.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
@@ -63,9 +68,41 @@ def run(cfg: DictConfig) -> int:
         return 0
     from moomins.pipeline import train_scene
 
+    reference = None
+    segmenter = str(cfg.get("segmenter", {}).get("name", "gt"))
+    if segmenter != "gt" or not scene.has_masks:
+        from moomins.init.segmentation import segment
+
+        # The scene as read (with its ground truth, when it has one) stays the reference that
+        # the evaluation matches the new masks to (by IoU); the method sees only the new masks.
+        reference = scene if scene.gt_R is not None else None
+        scene, report = segment(scene, cfg.segmenter)
+        log.info("segmenter=%s: %d instances", report.get("name", segmenter), scene.J)
     out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    train_scene(cfg, scene, out_dir)
+    train_scene(cfg, scene, out_dir, reference=reference)
+    print(run_summary(out_dir))
     return 0
+
+
+def run_summary(out_dir: Path) -> str:
+    """The lines printed at the end of a run: errors before and after, and where the outputs are."""
+    from moomins.report import read_run, table_row
+
+    metrics = read_run(out_dir)
+    row = table_row(out_dir.name, metrics)
+    units = row["units"]
+
+    def fmt(value: object, unit: str) -> str:
+        return "n/a" if value is None else f"{value:.2f} {unit}"
+
+    lines = [f"moomins: {row['steps']} steps in {row['time'] / 60:.1f} min "
+             f"(rasterizer {metrics.get('rasterizer')}, {metrics.get('surfels')} surfels)"]
+    for label, prefix in (("init ", "init "), ("final", "")):
+        lines.append(f"  {label}: MRE {fmt(row[prefix + 'MRE'], 'deg')}, MTE {fmt(row[prefix + 'MTE'], units)}, "
+                     f"d_c {fmt(row[prefix + 'd_c'], units)}")
+    lines.append(f"  outputs: {out_dir.resolve()} (poses.json, canonical.ply, mesh.ply, metrics.json, "
+                 "renders/, tensorboard/)")
+    return "\n".join(lines)
 
 
 # An absolute path: a relative one resolves only when this module runs as __main__, and the

@@ -1,9 +1,20 @@
 # @package _global_
 # `make demo`: the synthetic die scene at 320x240 with 20 instances (generated once into the
 # cache, then reused), from GT poses perturbed by 5 deg / 5 % of the camera distance.
+#
+# Tuned for a CPU run of ~1000 steps rather than the paper's 30k GPU steps (measured on the
+# project's 2-core CPU machine; the numbers are in the issue notes):
+# * camera 340 mm from the tray (the generator's default 600 mm leaves the dice 24 px wide,
+#   too few pixels of texture for rotations to 2 deg);
+# * model=staged (conf/model/staged.yaml): a blurred, translation-only coarse phase (the 5 %
+#   translation noise is ~0.9 of a die), the albedo painted from the photo, the surfels'
+#   shape held while poses and texture fit on the low-opacity sphere;
+# * a sphere at 0.85 x the silhouette radius: 0.85 gave 1.83 deg after 600 steps where
+#   1.0 gave 2.50 deg (the textured faces of a die lie inside its silhouette).
 defaults:
   - override /data: synthetic
   - override /init: gt_noise
+  - override /model: staged
 
 tag: demo
 data:
@@ -12,8 +23,12 @@ data:
   width: 320
   height: 240
   seed: 0
+  options:
+    distance: 340.0
 init:
   rot_deg: 5.0
   trans_rel: 0.05
+  radius: silhouette
+  radius_scale: 0.85
 trainer:
-  max_steps: 600
+  max_steps: 1000

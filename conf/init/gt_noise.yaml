@@ -4,4 +4,7 @@ name: gt_noise
 rot_deg: 5.0
 trans: 30.0
 trans_rel: null   # if set: trans = trans_rel x the median camera distance (overrides trans)
-radius: null      # sphere radius; null: half the GT model's diameter
+radius: silhouette  # sphere radius: a number | diameter (half the GT model's diameter) |
+                    # silhouette (its images match the masks' areas; see init/gt_noise.py)
+radius_scale: 1.0   # x the radius above (a low-opacity sphere a little inside the silhouette
+                    # places the painted texture better; see conf/experiment/demo.yaml)

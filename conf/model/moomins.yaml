@@ -19,7 +19,8 @@ surfels:
 instance_dropout: 0.6      # r_j
 gaussian_dropout: 0.3      # r_i
 background: random         # random | black | white
-pose_freeze_fraction: 0.0  # poses held fixed for this fraction of the run, after the coarse phase (0: the paper)
+shape_start_fraction: 0.0  # the surfels' shape (means, rotations, scales, opacities) is held fixed
+                           # for this fraction of the run while poses and albedo fit (0: the paper)
 mask_band_px: 1            # L_m ignores this many px on both sides of mask boundaries (0: the paper)
 coarse_to_fine:            # blur images and masks at first (0: the paper); see losses.coarse_to_fine_sigma
   sigma_rel: 0.15          # initial blur = this x the typical instance size in pixels

@@ -57,7 +57,10 @@ def build_callbacks(cfg: DictConfig, scene: MultiInstanceScene, init: Any, out_d
     if adc_cfg:
         config = density_config(adc_cfg, seed=seed)
         if config.mode != "off":
-            callbacks.append(DensityControl(config, max_steps))
+            # ADC's clock starts when the model releases the surfels' shape (model.
+            # shape_start_fraction): its 2DGS schedule is scaled to the steps that remain.
+            shape_start = int(round(float(cfg.model.get("shape_start_fraction", 0.0)) * max_steps))
+            callbacks.append(DensityControl(config, max(max_steps - shape_start, 1)))
 
     removal_cfg = _plain(callbacks_cfg.get("instance_removal"))
     if removal_cfg and removal_cfg.get("enabled", True):

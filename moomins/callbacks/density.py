@@ -306,6 +306,11 @@ class DensityControl(L.Callback):
         where the schedule says so. Returns what happened (empty when nothing)."""
         if self.config.mode == "off":
             return {}
+        # While the model holds the surfels' shape fixed (SystemConfig.shape_start_step) there is
+        # nothing to densify: ADC's clock starts when the shape is released.
+        step -= int(getattr(getattr(system, "config", None), "shape_start_step", 0) or 0)
+        if step < 0:
+            return {}
         s = self.schedule
         if step >= s.densify_until:
             return {}

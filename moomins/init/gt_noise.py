@@ -3,7 +3,9 @@
 The paper's protocol for XYZ1-5 and its convergence study (Sec. 5.3-5.4): every instance's
 rotation is perturbed by EXACTLY ``rot_deg`` degrees about a uniformly random axis, and its
 translation by EXACTLY ``trans`` scene units in a uniformly random direction; the geometry is
-a sphere of ``radius`` (default: half the GT model's diameter) about the object origin.
+a sphere of ``radius`` about the object origin: a number, ``diameter`` (half the GT model's
+diameter) or ``silhouette`` (the default: the sphere whose image matches the instances' mask
+areas at their initial depths, see ``silhouette_radius``).
 """
 
 from __future__ import annotations
@@ -40,6 +42,26 @@ def _model_radius(scene: MultiInstanceScene) -> float:
     raise ConfigError("init=gt_noise needs init.radius=... (the scene has no GT model to size the sphere)")
 
 
+def silhouette_radius(scene: MultiInstanceScene, t: np.ndarray) -> float:
+    """Radius r of the sphere whose images have the instances' mask areas: A_j = pi (f r / z_j)^2.
+
+    Not in the paper. Half the model's diameter over-sizes the sphere for any object that is
+    not itself a sphere (a die's silhouette is ~25 % smaller in area); the mask loss then pushes
+    every instance away from the camera and the texture painted on the sphere is mis-placed.
+    Uses the amodal masks of the instances that are (nearly) unoccluded, their depths z_j from
+    the initial poses t (J,3) and f = sqrt(fx fy); with fewer than three such instances, the
+    75th percentile over all (occlusion only ever shrinks a mask).
+    """
+    areas = scene.amodal_masks.reshape(scene.J, -1).sum(1).astype(np.float64)
+    visible = scene.visible_masks.reshape(scene.J, -1).sum(1).astype(np.float64)
+    focal = float(np.sqrt(scene.K[0, 0] * scene.K[1, 1]))
+    radii = np.asarray(t, np.float64)[:, 2] * np.sqrt(areas / np.pi) / focal
+    whole = visible >= 0.95 * areas
+    if int(whole.sum()) >= 3:
+        return float(np.median(radii[whole]))
+    return float(np.percentile(radii, 75))
+
+
 @INITIALISERS.register("gt_noise")
 def gt_noise_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any], seed: int = 0) -> Initialisation:
     """Noisy ground truth + sphere (see the module docstring). Needs GT poses in the scene."""
@@ -53,9 +75,19 @@ def gt_noise_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any], s
         trans = float(cfg["trans_rel"]) * float(np.median(scene.gt_t[:, 2]))
     if trans is None or float(trans) < 0 or float(cfg.get("rot_deg", 0)) < 0:
         raise ConfigError(f"init.rot_deg and init.trans must be >= 0, got {cfg.get('rot_deg')}, {trans}")
-    radius = cfg.get("radius") or _model_radius(scene)
     R, t = perturb_poses(np.asarray(scene.gt_R, float), np.asarray(scene.gt_t, float),
                          float(cfg.get("rot_deg", 5.0)), float(trans), seed)
+    radius = cfg.get("radius") or "diameter"
+    if radius == "silhouette":
+        radius = silhouette_radius(scene, t)
+    elif radius == "diameter":
+        radius = _model_radius(scene)
+    elif not isinstance(radius, (int, float)) or float(radius) <= 0:
+        raise ConfigError(f"init.radius must be a positive number, diameter or silhouette; got {radius!r}")
+    scale = float(cfg.get("radius_scale", 1.0))
+    if not scale > 0:
+        raise ConfigError(f"init.radius_scale must be > 0, got {scale}")
+    radius = float(radius) * scale
     return Initialisation(
         R=R, t=t, geometry="sphere", radius=float(radius), center=np.zeros(3), units=scene.units,
         report={"name": "gt_noise", "rot_deg": float(cfg.get("rot_deg", 5.0)), "trans": float(trans),

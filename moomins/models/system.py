@@ -38,6 +38,10 @@ from moomins.models.shading import DeferredShader
 from moomins.models.surfels import PARAMETER_NAMES, CanonicalSurfels
 from moomins.rasterizers import RasterOutput, get_rasterizer
 
+# The surfels' shape (held fixed before SystemConfig.shape_start_step); albedo and roughness
+# are not in it: painting the object while its shape waits is the point of the delay.
+SHAPE_GROUPS = ("means", "quats", "log_scales", "opacity_logits")
+
 
 @dataclass
 class LearningRates:
@@ -72,12 +76,10 @@ class SystemConfig:
     loss_weights: dict = field(default_factory=lambda: {"mask": 1.0, "normal": 0.05, "distortion": 1000.0})
     loss_start: dict = field(default_factory=lambda: {"mask": 0, "normal": 7000, "distortion": 3000})
     normal_depth: str = "median"  # which rendered depth L_n differentiates
-    pose_freeze_steps: int = 0  # after the coarse phase, poses held fixed while the object forms
     blur_start_px: float = 0.0  # coarse-to-fine: initial blur of images and masks (pixels)
     blur_until_step: int = 0  # ... decaying linearly to none at this step
     coarse_translation_only: bool = False  # while blurred, only translations move
-    alternate_every: int = 0  # after the coarse phase: blocks of this many steps alternate
-    # between "object only" and "poses only" (0: everything together, as the paper)
+    shape_start_step: int = 0  # surfel geometry (not albedo) is held fixed before this step
     lr: LearningRates = field(default_factory=LearningRates)
     seed: int = 0
 
@@ -238,25 +240,19 @@ class MooMInsSystem(L.LightningModule):
             "pose_translation": (lr.pose_translation, lr.pose_translation_final),
         }
         coarse = self.config.coarse_translation_only and step < self.config.blur_until_step
-        object_start = self.config.blur_until_step if self.config.coarse_translation_only else 0
-        frozen = object_start <= step < object_start + self.config.pose_freeze_steps
+        shape_frozen = step < self.config.shape_start_step
         for group in self.optimizer_torch().param_groups:
             group.setdefault("initial_lr", group["lr"])
             if group["name"] in schedules:
                 group["lr"] = exponential_lr(*schedules[group["name"]], step, total)
             else:
                 group["lr"] = group["initial_lr"]
-            if frozen and group["name"].startswith("pose_"):
-                group["lr"] = 0.0
             # The coarse phase aligns positions on blurred images and masks: rotations and the
             # object would only learn the blur.
             if coarse and group["name"] != "pose_translation":
                 group["lr"] = 0.0
-            if not coarse and self.config.alternate_every > 0 and not frozen:
-                block = (step - object_start) // self.config.alternate_every
-                poses_turn = block % 2 == 1
-                if group["name"].startswith("pose_") != poses_turn:
-                    group["lr"] = 0.0
+            if shape_frozen and group["name"] in SHAPE_GROUPS:
+                group["lr"] = 0.0
 
     def optimizer_torch(self) -> torch.optim.Optimizer:
         """The torch optimizer itself (Lightning wraps it)."""

@@ -4,6 +4,7 @@ constructed gradient pattern, Adam state alignment, opacity reset, schedule and 
 from __future__ import annotations
 
 import math
+import types
 
 import pytest
 import torch
@@ -240,3 +241,24 @@ def test_off_mode_and_bad_config() -> None:
     assert DensityControl(DensityConfig(mode="off"), 3000).after_step(system, 60) == {}
     with pytest.raises(ConfigError):
         DensityControl(DensityConfig(mode="bogus"), 3000)
+
+
+def test_the_clock_starts_when_the_model_releases_the_shape() -> None:
+    means = torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0]])
+    surfels = make_surfels(means, torch.full((3, 2), 0.02), torch.tensor([0.9, 0.5, 0.6]))
+    system = FakeSystem(surfels, *_identity_poses(2), camera(), extent=1.0)
+    system.config = types.SimpleNamespace(shape_start_step=400)
+    callback = DensityControl(DensityConfig(prune_opacity=0.0), max_steps=3000)  # (50, 1500, 10, 300)
+    resets = []
+    for step in range(1, 1101):
+        _adam_step_with_row_gradients(system)
+        means2d = torch.zeros(6, 2, requires_grad=True)
+        means2d.grad = torch.full((6, 2), 1e-5)
+        system.last_render = {"means2d": means2d, "visible": torch.ones(6, dtype=torch.bool),
+                              "canonical_index": torch.arange(3).repeat(2), "n_canonical": system.surfels.n}
+        events = callback.after_step(system, step)
+        if step < 400:
+            assert events == {}
+        if events.get("opacity_reset"):
+            resets.append(step)
+    assert resets == [700, 1000]

@@ -122,3 +122,33 @@ def test_single_instance_pose_recovers_from_five_degrees() -> None:
         if error < 0.5:
             break
     assert error < 0.5, f"still {error:.2f} deg off after {step + 1} steps"
+
+
+def test_the_staged_schedule_moves_only_what_each_phase_allows(tiny_die_scene_dir: Path) -> None:
+    """model=staged: translations alone while blurred; the shape waits until shape_start."""
+    cfg = _cfg(tiny_die_scene_dir, 100, "model=staged", "model.surfels.count=400")
+    scene = load_scene(cfg.data)
+    system = build_system(cfg, scene, INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
+    optimizer = system.configure_optimizers()
+    system.optimizer_torch = lambda: optimizer  # no Trainer here: the schedule is plain arithmetic
+    assert (system.config.blur_until_step, system.config.shape_start_step) == (10, 60)
+    assert system.config.blur_start_px > 0 and system.coarse_end_hooks  # the albedo is re-painted
+
+    def rates(step: int) -> dict[str, float]:
+        system._apply_lr_schedule(step)
+        return {g["name"]: g["lr"] for g in optimizer.param_groups}
+
+    coarse, posing, joint = rates(5), rates(30), rates(80)
+    assert coarse["pose_translation"] > 0 and all(v == 0 for k, v in coarse.items() if k != "pose_translation")
+    for name in ("means", "quats", "log_scales", "opacity_logits"):
+        assert posing[name] == 0 and joint[name] > 0, name
+    assert posing["albedo"] > 0 and posing["pose_rotation"] > 0
+    # exponential decay to the staged final rate of 3e-5 (not the paper's 1e-5)
+    assert math.isclose(rates(100)["pose_rotation"], 3e-5, rel_tol=1e-9)
+    # the paper's schedule: everything moves from the first step
+    plain = build_system(_cfg(tiny_die_scene_dir, 100, "model.coarse_to_fine.sigma_rel=0"), scene,
+                         INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
+    plain_optimizer = plain.configure_optimizers()
+    plain.optimizer_torch = lambda: plain_optimizer
+    plain._apply_lr_schedule(0)
+    assert all(g["lr"] > 0 for g in plain_optimizer.param_groups)

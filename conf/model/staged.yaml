@@ -1,0 +1,19 @@
+# The MooMIns model with moomins' staged schedule for short (CPU) runs: the paper's model and
+# losses, but (1) a blurred, translation-only coarse phase, after which the albedo is painted
+# from the photo through the corrected poses, (2) the surfels' shape held fixed while poses and
+# texture fit on the initial low-opacity geometry, and (3) pose rates that decay to 3e-5, not
+# 1e-5, so that the poses still move once the shape is free. Measured on the demo (issue 4):
+# MRE 5 -> 6-12 deg with the paper's joint schedule over 600 steps, -> <= 2 deg with this one.
+defaults:
+  - moomins
+  - _self_
+
+surfels:
+  albedo_init: project
+coarse_to_fine:
+  translation_only: true
+  until_fraction: 0.1
+shape_start_fraction: 0.6
+lr:
+  pose_rotation_final: 3.0e-5
+  pose_translation_final: 3.0e-5

@@ -179,12 +179,15 @@ def _albedo_painter(scene: MultiInstanceScene):  # noqa: ANN202
 
 
 def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path,
-                reference: Optional[MultiInstanceScene] = None) -> dict[str, Any]:
+                reference: Optional[MultiInstanceScene] = None,
+                timings: Optional[dict[str, float]] = None) -> dict[str, Any]:
     """Initialise, optimise for ``trainer.max_steps`` steps and write the run outputs to out_dir.
 
     ``reference``: the scene with ground truth when ``scene``'s masks came from a segmenter;
-    the evaluation matches the instances to its GT ones by mask IoU.
+    the evaluation matches the instances to its GT ones by mask IoU. ``timings``: seconds of
+    the stages before this one (loading, segmentation), recorded in metrics.json with the rest.
     """
+    timings = dict(timings or {})
     from moomins.callbacks import build_callbacks
 
     out_dir = Path(out_dir)
@@ -194,7 +197,10 @@ def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path,
     started = time.time()
     L.seed_everything(int(cfg.seed), workers=True, verbose=False)
 
+    stage = time.time()
     init = INITIALISERS.get(str(cfg.init.name))(scene, cfg.init, int(cfg.seed))
+    timings["initialisation"] = time.time() - stage
+    log.info("init=%s: %.1f s", cfg.init.name, timings["initialisation"])
     system = build_system(cfg, scene, init)
     log.info("rasterizer: %s", system.rasterizer_name)
     datamodule = MultiInstanceDataModule(
@@ -216,8 +222,15 @@ def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path,
         num_sanity_val_steps=0,
         limit_val_batches=0,
     )
+    stage = time.time()
     trainer.fit(system, datamodule=datamodule)
-    summary = finish_run(system, scene, init, callbacks, out_dir, seconds=time.time() - started, cfg=cfg)
+    # fit includes the evaluation callback's init and final meshes; they are reported apart
+    timings["optimisation"] = time.time() - stage
+    mesh_seconds = _mesh_seconds(callbacks)
+    timings.update(mesh_seconds)
+    timings["optimisation"] -= sum(mesh_seconds.values())
+    summary = finish_run(system, scene, init, callbacks, out_dir, seconds=time.time() - started, cfg=cfg,
+                         timings=timings)
     marker.unlink(missing_ok=True)
     return summary
 
@@ -226,8 +239,21 @@ def _callback(callbacks: list[L.Callback], kind: type) -> Any:
     return next((c for c in callbacks if isinstance(c, kind)), None)
 
 
+def _mesh_seconds(callbacks: list[L.Callback]) -> dict[str, float]:
+    """Seconds the mesh evaluator spent per stage ({"mesh_init": s, "mesh_final": s})."""
+    from moomins.callbacks.evaluation import EvaluationCallback
+
+    evaluation = _callback(callbacks, EvaluationCallback)
+    out: dict[str, float] = {}
+    for stage, result in ((evaluation.results if evaluation is not None else {}) or {}).items():
+        if isinstance(result, dict) and result.get("mesh_seconds") is not None:
+            out[f"mesh_{stage}"] = float(result["mesh_seconds"])
+    return out
+
+
 def finish_run(system: MooMInsSystem, scene: MultiInstanceScene, init: Initialisation,
-               callbacks: list[L.Callback], out_dir: Path, seconds: float, cfg: DictConfig) -> dict[str, Any]:
+               callbacks: list[L.Callback], out_dir: Path, seconds: float, cfg: DictConfig,
+               timings: Optional[dict[str, float]] = None) -> dict[str, Any]:
     """Write poses.json, canonical.ply, renders/ and, last, metrics.json."""
     from moomins.callbacks.evaluation import EvaluationCallback
     from moomins.outputs import instance_records, metrics_block, write_canonical_ply, write_metrics, \
@@ -253,6 +279,7 @@ def finish_run(system: MooMInsSystem, scene: MultiInstanceScene, init: Initialis
         "instances": instance_records(scene.instance_ids, gt_index, ~active, results["final"], removal),
         "steps": int(system.global_step),
         "seconds": float(seconds),
+        "timings": {k: round(float(v), 2) for k, v in (timings or {}).items()},
         "rasterizer": system.rasterizer_name,
         "surfels": int(system.surfels.n),
         "instances_active": int(active.sum()),

@@ -16,6 +16,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+import time
 from pathlib import Path
 
 # OpenMP threads that spin while waiting steal the cores that the rasterizer's own worker
@@ -61,7 +62,9 @@ def run(cfg: DictConfig) -> int:
     from moomins.datamodules.readers import load_scene
 
     validate_config(cfg)
+    started = time.time()
     scene = load_scene(cfg.data)
+    timings = {"loading": time.time() - started}
     print(scene.summary())
     if cfg.trainer.max_steps == 0:
         print("trainer.max_steps=0: scene and config are valid; nothing to optimise.")
@@ -76,10 +79,13 @@ def run(cfg: DictConfig) -> int:
         # The scene as read (with its ground truth, when it has one) stays the reference that
         # the evaluation matches the new masks to (by IoU); the method sees only the new masks.
         reference = scene if scene.gt_R is not None else None
+        started = time.time()
         scene, report = segment(scene, cfg.segmenter)
-        log.info("segmenter=%s: %d instances", report.get("name", segmenter), scene.J)
+        timings["segmentation"] = time.time() - started
+        log.info("segmenter=%s: %d instances (%.1f s)", report.get("name", segmenter), scene.J,
+                 timings["segmentation"])
     out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
-    train_scene(cfg, scene, out_dir, reference=reference)
+    train_scene(cfg, scene, out_dir, reference=reference, timings=timings)
     print(run_summary(out_dir))
     return 0
 
@@ -100,6 +106,9 @@ def run_summary(out_dir: Path) -> str:
     for label, prefix in (("init ", "init "), ("final", "")):
         lines.append(f"  {label}: MRE {fmt(row[prefix + 'MRE'], 'deg')}, MTE {fmt(row[prefix + 'MTE'], units)}, "
                      f"d_c {fmt(row[prefix + 'd_c'], units)}")
+    timings = metrics.get("timings") or {}
+    if timings:
+        lines.append("  stages : " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
     lines.append(f"  outputs: {out_dir.resolve()} (poses.json, canonical.ply, mesh.ply, metrics.json, "
                  "renders/, tensorboard/)")
     return "\n".join(lines)

@@ -48,3 +48,27 @@ def test_a_bare_image_folder_runs_end_to_end_with_the_classical_segmenter(die_sc
     assert metrics["units"] == "sfm" and metrics["steps"] >= 2
     assert np.isfinite([v for e in entries for v in e["cam_t_m2c"]]).all()
     assert summary is not None
+
+
+def test_the_command_line_segments_a_bop_scene_and_evaluates_against_its_ground_truth(die_scene_dir,
+                                                                                      tmp_path: Path) -> None:
+    """python -m moomins.train with segmenter=classical on a scene that HAS GT masks: the method
+    gets the new masks only, the evaluation matches them to the GT instances by IoU."""
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    result = subprocess.run([
+        sys.executable, "-m", "moomins.train", "data=bop", f"data.scene_dir={die_scene_dir}",
+        "segmenter=classical", "init=sfm", "trainer.max_steps=2", "trainer.enable_progress_bar=false",
+        "model.surfels.count=200", "callbacks.mesh_eval.enabled=false", "callbacks.image_logging.enabled=false",
+        "callbacks.adc.mode=off", "callbacks.instance_removal.enabled=false",
+        "init.features.tilt=1.0", "init.mapper_runs=1", f"hydra.run.dir={run}",
+    ], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "segmenter=classical" in result.stderr + result.stdout
+    metrics = json.loads((run / "metrics.json").read_text())
+    matched = [i for i in metrics["instances"] if i["gt_index"] is not None]
+    assert len(matched) >= 0.9 * len(metrics["instances"]) and np.isfinite(metrics["final"]["mre_deg"])
+    assert {"loading", "segmentation", "initialisation", "optimisation"} <= set(metrics["timings"])
+    assert "outputs:" in result.stdout and "stages :" in result.stdout

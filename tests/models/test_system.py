@@ -84,6 +84,9 @@ def test_fit_lowers_the_loss_and_writes_every_output(tiny_die_scene_dir: Path, t
         assert set(metrics[stage]) >= {"mre_deg", "mte", "chamfer"}
         assert metrics[stage]["mre_deg"] is not None and math.isfinite(metrics[stage]["mre_deg"])
     assert len(metrics["instances"]) == scene.J and summary["steps"] == 30
+    # the time of each stage; the mesh evaluation is counted apart from the optimisation
+    assert {"initialisation", "optimisation", "mesh_init", "mesh_final"} <= set(metrics["timings"])
+    assert all(v >= 0 for v in metrics["timings"].values())
     poses = json.loads((tmp_path / "poses.json").read_text())
     assert len(poses) == scene.J and len(poses[0]["cam_R_m2c"]) == 9 and poses[0]["removed"] is False
     losses = _events(tmp_path, "loss/total")

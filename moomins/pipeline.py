@@ -274,6 +274,8 @@ def finish_run(system: MooMInsSystem, scene: MultiInstanceScene, init: Initialis
     removal = getattr(system, "removal_errors", None)
     payload = {
         "units": "mm" if init.units == "mm" else "sfm",
+        # MTE and d_c are measured after the Sim(3) alignment onto the ground truth: in its units
+        "error_units": scene.units,
         "init": metrics_block(results["init"]),
         "final": metrics_block(results["final"]),
         "instances": instance_records(scene.instance_ids, gt_index, ~active, results["final"], removal),

@@ -53,7 +53,8 @@ def table_row(name: str, metrics: dict[str, Any]) -> dict[str, Any]:
         row[prefix + "d_c"] = values.get("chamfer")
     row["steps"] = metrics.get("steps")
     row["time"] = metrics.get("seconds")
-    row["units"] = metrics.get("units", "unknown")
+    # errors are in the ground truth's units (the run's own may be SfM units)
+    row["units"] = metrics.get("error_units", metrics.get("units", "unknown"))
     return row
 
 

@@ -30,6 +30,11 @@ def test_rows_in_the_layout_of_table_2(tmp_path: Path, capsys) -> None:  # noqa:
     assert "in mm" in out[-1]
 
 
+def test_errors_of_an_sfm_run_are_in_the_ground_truths_units(tmp_path: Path, capsys) -> None:  # noqa: ANN001
+    assert main([str(_run(tmp_path, "syn1", units="sfm", error_units="mm"))]) == 0
+    assert "MTE and d_c in mm" in capsys.readouterr().out
+
+
 def test_unfinished_and_missing_runs_fail_naming_the_directory(tmp_path: Path) -> None:
     running = _run(tmp_path, "busy")
     (running / "RUNNING").write_text("")

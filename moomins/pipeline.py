@@ -119,9 +119,11 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
         rasterizer=resolve_backend_name(str(cfg.rasterizer.name)),
         config=system_config(cfg.model, int(cfg.trainer.max_steps), seed, typical_instance_size_px(scene)),
     )
-    if str(cfg.model.surfels.get("geometry", "init")) == "hull":
+    hull = str(cfg.model.surfels.get("geometry", "init")) == "hull"
+    if hull:
         system.coarse_end_hooks.append(_hull_builder(scene, cfg.model.surfels, seed))
-    if paint is not None:
+    if paint is not None and (hull or system.config.coarse_translation_only):
+        # new surfels, or poses that the coarse phase moved: paint again
         system.coarse_end_hooks.append(lambda s: paint(s.surfels, s.poses))
     return system
 
@@ -129,7 +131,7 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
 def _hull_builder(scene: MultiInstanceScene, surfel_cfg: DictConfig, seed: int):  # noqa: ANN202
     """callable(system): replace the canonical surfels by surfels on the visual hull."""
     from moomins.init.hull import carve_visual_hull, surfels_on_mesh
-    from moomins.models.initialisers import point_cloud_surfels
+    from moomins.models.initialisers import frames_with_normal, point_cloud_surfels
     from moomins.models.optim_ops import replace_all
 
     masks = torch.from_numpy(scene.amodal_masks)
@@ -149,8 +151,6 @@ def _hull_builder(scene: MultiInstanceScene, surfel_cfg: DictConfig, seed: int):
             fresh = point_cloud_surfels(points, None, channels=system.surfels.channels,
                                         opacity=float(surfel_cfg.get("hull_opacity", 0.5)),
                                         roughness=float(surfel_cfg.roughness), seed=seed)
-            from moomins.models.initialisers import frames_with_normal
-
             tensors = {k: v.detach().clone() for k, v in fresh.params.items()}
             tensors["quats"] = frames_with_normal(torch.as_tensor(normals, dtype=torch.float32))
             replace_all(system.surfels, system.optimizer_torch(), tensors)

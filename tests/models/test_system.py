@@ -155,3 +155,30 @@ def test_the_staged_schedule_moves_only_what_each_phase_allows(tiny_die_scene_di
     plain.optimizer_torch = lambda: plain_optimizer
     plain._apply_lr_schedule(0)
     assert all(g["lr"] > 0 for g in plain_optimizer.param_groups)
+
+
+def test_hull_geometry_replaces_the_sphere_when_the_coarse_phase_ends(tiny_die_scene_dir: Path) -> None:
+    """model.surfels.geometry=hull: the hook carves the masks through the current poses, swaps in
+    surfels on the hull (optimizer state aligned) and paints them from the photo."""
+    from moomins.models.optim_ops import check_aligned
+
+    cfg = _cfg(tiny_die_scene_dir, 100, "model=staged", "model.surfels.geometry=hull",
+               "model.surfels.hull_resolution=32", "init.rot_deg=0", "init.trans=0")
+    scene = load_scene(cfg.data)
+    system = build_system(cfg, scene, INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
+    optimizer = system.configure_optimizers()
+    system.optimizer_torch = lambda: optimizer
+    before = system.surfels.params["means"].detach().clone()
+    assert len(system.coarse_end_hooks) == 2  # carve, then paint
+    for hook in system.coarse_end_hooks:
+        hook(system)
+    check_aligned(system.surfels, optimizer)
+    after = system.surfels.activated()
+    assert system.surfels.n == 400 and not torch.equal(after.means, before)
+    # from exact poses the hull is around the die: at its circumradius, give or take the
+    # tiny scene's pixels (one is ~2.5 % of the die) and the 32^3 grid
+    radius = 0.5 * float(scene.diameter)
+    distance = after.means.norm(dim=-1)
+    assert 0.75 * radius < float(distance.median()) < 1.1 * radius and float(distance.max()) < 1.3 * radius
+    assert float(after.opacities.mean()) == pytest.approx(0.5, abs=1e-4)
+    assert float((after.albedo - 0.2).abs().max()) > 0.05  # painted, not the constant

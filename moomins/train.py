@@ -109,8 +109,9 @@ def run_summary(out_dir: Path) -> str:
     timings = metrics.get("timings") or {}
     if timings:
         lines.append("  stages : " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
-    lines.append(f"  outputs: {out_dir.resolve()} (poses.json, canonical.ply, mesh.ply, metrics.json, "
-                 "renders/, tensorboard/)")
+    written = [name for name in ("poses.json", "canonical.ply", "mesh.ply", "metrics.json", "renders/",
+                                 "tensorboard/") if (out_dir / name.rstrip("/")).exists()]
+    lines.append(f"  outputs: {out_dir.resolve()} ({', '.join(written)})")
     return "\n".join(lines)
 
 

@@ -4,8 +4,9 @@ The paper's protocol for XYZ1-5 and its convergence study (Sec. 5.3-5.4): every 
 rotation is perturbed by EXACTLY ``rot_deg`` degrees about a uniformly random axis, and its
 translation by EXACTLY ``trans`` scene units in a uniformly random direction; the geometry is
 a sphere of ``radius`` about the object origin: a number, ``diameter`` (half the GT model's
-diameter) or ``silhouette`` (the default: the sphere whose image matches the instances' mask
-areas at their initial depths, see ``silhouette_radius``).
+diameter; used when the key is absent) or ``silhouette`` (conf/init/gt_noise.yaml's default:
+the sphere whose images match the instances' mask areas at their initial depths, see
+``silhouette_radius``), times ``radius_scale``.
 """
 
 from __future__ import annotations
@@ -45,9 +46,9 @@ def _model_radius(scene: MultiInstanceScene) -> float:
 def silhouette_radius(scene: MultiInstanceScene, t: np.ndarray) -> float:
     """Radius r of the sphere whose images have the instances' mask areas: A_j = pi (f r / z_j)^2.
 
-    Not in the paper. Half the model's diameter over-sizes the sphere for any object that is
-    not itself a sphere (a die's silhouette is ~25 % smaller in area); the mask loss then pushes
-    every instance away from the camera and the texture painted on the sphere is mis-placed.
+    Not in the paper, which gives no radius. Needs no model: half the diameter is only known
+    with a GT model, and over-sizes the sphere for anything that is not itself a sphere (the
+    demo's dice: 19.0 mm from the silhouettes vs 20.0 mm from the diameter).
     Uses the amodal masks of the instances that are (nearly) unoccluded, their depths z_j from
     the initial poses t (J,3) and f = sqrt(fx fy); with fewer than three such instances, the
     75th percentile over all (occlusion only ever shrinks a mask).

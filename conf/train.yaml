@@ -13,6 +13,9 @@ defaults:
 seed: 0
 # Short free-text tag shown in the run summary and written to metrics.json.
 tag: null
+# Resume from a checkpoint of an earlier run of the same config (RUN/tensorboard/checkpoints/
+# *.ckpt; the surfel count may have changed since the start).
+ckpt_path: null
 
 hydra:
   run:

@@ -223,7 +223,10 @@ def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path,
         limit_val_batches=0,
     )
     stage = time.time()
-    trainer.fit(system, datamodule=datamodule)
+    ckpt_path = cfg.get("ckpt_path")
+    if ckpt_path is not None and not Path(str(ckpt_path)).is_file():
+        raise ConfigError(f"ckpt_path={ckpt_path}: no such checkpoint file")
+    trainer.fit(system, datamodule=datamodule, ckpt_path=None if ckpt_path is None else str(ckpt_path))
     # fit includes the evaluation callback's init and final meshes; they are reported apart
     timings["optimisation"] = time.time() - stage
     mesh_seconds = _mesh_seconds(callbacks)

@@ -110,7 +110,22 @@ class EvaluationCallback(L.Callback):
         if result.get("mre_deg") is not None:
             system.progress_mre = float(result["mre_deg"])
 
+    def state_dict(self) -> dict[str, Any]:
+        # A resumed run keeps the "Init" of the run it resumes, not the poses at the checkpoint.
+        # Plain numbers only: checkpoints are loaded with torch.load(weights_only=True).
+        init = self.results.get("init") or {}
+        return {"init": {k: (None if v is None else float(v)) for k, v in init.items()
+                         if v is None or isinstance(v, (int, float, np.floating, np.integer))}}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        if state_dict.get("init"):
+            self.results["init"] = dict(state_dict["init"])
+
     def on_train_start(self, trainer: L.Trainer, system: Any) -> None:
+        if self.results["init"] is not None and int(trainer.global_step) > 0:
+            log.info("resumed at step %d: Init metrics are the checkpoint's (MRE %.3f deg)",
+                     int(trainer.global_step), self.results["init"].get("mre_deg") or float("nan"))
+            return
         self.results["init"] = self.evaluate(system, "init")
         self._log(system, self.results["init"], "eval_init")
         if self.results["init"]:

@@ -14,7 +14,7 @@ import lightning as L
 import numpy as np
 import torch
 from torch import Tensor
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Subset
 
 from moomins.errors import ConfigError
 from moomins.masking import aggregate_masks, boundary_band, masked_reference
@@ -120,4 +120,8 @@ class MultiInstanceDataModule(L.LightningDataModule):
                                               mask_band_px)
 
     def train_dataloader(self) -> DataLoader:
-        return DataLoader(self.dataset, batch_size=None, shuffle=False, num_workers=0)
+        # Item k is step k's draw (seeded by k): a run resumed at step s continues with item s
+        # instead of replaying the first draws. Lightning asks for the loader after restoring.
+        start = int(self.trainer.global_step) if self.trainer is not None else 0
+        items = self.dataset if start == 0 else Subset(self.dataset, range(start, len(self.dataset)))
+        return DataLoader(items, batch_size=None, shuffle=False, num_workers=0)

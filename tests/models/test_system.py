@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import types
 from pathlib import Path
 
 import numpy as np
@@ -182,3 +183,29 @@ def test_hull_geometry_replaces_the_sphere_when_the_coarse_phase_ends(tiny_die_s
     assert 0.75 * radius < float(distance.median()) < 1.1 * radius and float(distance.max()) < 1.3 * radius
     assert float(after.opacities.mean()) == pytest.approx(0.5, abs=1e-4)
     assert float((after.albedo - 0.2).abs().max()) > 0.05  # painted, not the constant
+
+
+def test_a_run_resumes_from_its_checkpoint_after_the_surfels_grew(tiny_die_scene_dir: Path, tmp_path: Path) -> None:
+    """ckpt_path=...: surfels (grown by ADC), poses, optimizer and callbacks' state come back;
+    the resumed run keeps the first run's Init metrics."""
+    common = ("callbacks.mesh_eval.enabled=false", "callbacks.image_logging.enabled=false",
+              "callbacks.adc.grad_threshold=0.0", "callbacks.instance_removal.enabled=false")
+    first = _cfg(tiny_die_scene_dir, 30, *common)  # the scaled schedule densifies at step 10
+    scene = load_scene(first.data)
+    train_scene(first, scene, tmp_path / "first")
+    grown = json.loads((tmp_path / "first" / "metrics.json").read_text())
+    assert grown["surfels"] > 400
+    checkpoint = next((tmp_path / "first").rglob("*.ckpt"))
+    second = _cfg(tiny_die_scene_dir, 36, *common, f"ckpt_path='{checkpoint}'")
+    train_scene(second, scene, tmp_path / "second")
+    resumed = json.loads((tmp_path / "second" / "metrics.json").read_text())
+    assert resumed["steps"] == 36 and resumed["surfels"] >= grown["surfels"]
+    assert resumed["init"]["mre_deg"] == pytest.approx(grown["init"]["mre_deg"])
+    # the resumed data stream continues at step 30 (item k is step k's draw)
+    from moomins.datamodules.multi_instance import MultiInstanceDataModule
+
+    module = MultiInstanceDataModule(scene, steps=36)
+    module.trainer = types.SimpleNamespace(global_step=30)
+    assert [int(item["step"]) for item in module.train_dataloader()] == list(range(30, 36))
+    with pytest.raises(Exception, match="no such checkpoint"):
+        train_scene(_cfg(tiny_die_scene_dir, 36, *common, "ckpt_path=/nonexistent.ckpt"), scene, tmp_path / "bad")

@@ -24,8 +24,12 @@ from pathlib import Path
 
 import torch
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from scenes import fibonacci_sphere  # noqa: E402
+
+from moomins.geometry import matrix_to_quaternion  # noqa: E402
 from moomins.registry import RASTERIZERS  # noqa: E402
 
 
@@ -34,10 +38,7 @@ def multi_instance_scene(instances: int, surfels: int, width: int, height: int, 
     """J copies of one spherical surfel object at random rotations on a grid in front of the camera."""
     gen = torch.Generator().manual_seed(seed)
     # Canonical object: N surfels on a unit sphere (Fibonacci lattice), tangent to it, sized to cover it.
-    k = torch.arange(surfels, dtype=torch.float64) + 0.5
-    phi = torch.acos(1 - 2 * k / surfels)
-    theta = math.pi * (1 + 5**0.5) * k
-    normal = torch.stack([torch.cos(theta) * torch.sin(phi), torch.sin(theta) * torch.sin(phi), torch.cos(phi)], -1)
+    normal = fibonacci_sphere(surfels)
     radius = 1.0
     spacing = radius * math.sqrt(4 * math.pi / surfels)
     scale = torch.full((surfels, 2), 0.6 * spacing, dtype=torch.float64)
@@ -71,22 +72,13 @@ def multi_instance_scene(instances: int, surfels: int, width: int, height: int, 
         rots.append(R @ rot_obj)
     means = torch.cat(means)
     rots = torch.cat(rots)
-    quats = _matrix_to_quaternion(rots)
+    quats = matrix_to_quaternion(rots)
     K = torch.tensor([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]], dtype=torch.float64)
     f32 = torch.float32
     return dict(means=means.to(f32), quats=quats.to(f32), scales=scale.repeat(instances, 1).to(f32),
                 opacities=opac.repeat(instances).to(f32), features=feats.repeat(instances, 1).to(f32),
                 K=K.to(f32), width=width, height=height, background=torch.rand(channels, generator=gen).to(f32),
                 near=0.05 * depth, far=100.0 * depth)
-
-
-def _matrix_to_quaternion(R: torch.Tensor) -> torch.Tensor:
-    w = torch.sqrt((1 + R[:, 0, 0] + R[:, 1, 1] + R[:, 2, 2]).clamp_min(1e-12)) / 2
-    x = (R[:, 2, 1] - R[:, 1, 2]) / (4 * w)
-    y = (R[:, 0, 2] - R[:, 2, 0]) / (4 * w)
-    z = (R[:, 1, 0] - R[:, 0, 1]) / (4 * w)
-    q = torch.stack([w, x, y, z], -1)
-    return q / q.norm(dim=-1, keepdim=True)
 
 
 def time_step(rasterize, scene: dict, repeats: int) -> tuple[float, float, int]:

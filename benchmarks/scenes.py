@@ -16,6 +16,8 @@ from typing import Optional
 import torch
 from torch import Tensor
 
+from moomins.geometry import matrix_to_quaternion
+
 
 @dataclass
 class BenchScene:
@@ -78,25 +80,6 @@ def random_rotations(n: int, g: torch.Generator) -> Tensor:
     return q
 
 
-def matrix_to_quaternion(rot: Tensor) -> Tensor:
-    """(n,3,3) → (n,4) wxyz, vectorised (largest-component branch per row)."""
-    m = rot
-    diag = torch.stack([
-        1 + m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2],
-        1 + m[:, 0, 0] - m[:, 1, 1] - m[:, 2, 2],
-        1 - m[:, 0, 0] + m[:, 1, 1] - m[:, 2, 2],
-        1 - m[:, 0, 0] - m[:, 1, 1] + m[:, 2, 2],
-    ], -1)
-    pick = diag.argmax(-1)
-    s = torch.sqrt(diag.gather(1, pick[:, None]).clamp_min(1e-12))[:, 0] * 2  # 4 * |component|
-    w = torch.stack([0.25 * s, (m[:, 2, 1] - m[:, 1, 2]) / s, (m[:, 0, 2] - m[:, 2, 0]) / s, (m[:, 1, 0] - m[:, 0, 1]) / s], -1)
-    x = torch.stack([(m[:, 2, 1] - m[:, 1, 2]) / s, 0.25 * s, (m[:, 0, 1] + m[:, 1, 0]) / s, (m[:, 0, 2] + m[:, 2, 0]) / s], -1)
-    y = torch.stack([(m[:, 0, 2] - m[:, 2, 0]) / s, (m[:, 0, 1] + m[:, 1, 0]) / s, 0.25 * s, (m[:, 1, 2] + m[:, 2, 1]) / s], -1)
-    z = torch.stack([(m[:, 1, 0] - m[:, 0, 1]) / s, (m[:, 0, 2] + m[:, 2, 0]) / s, (m[:, 1, 2] + m[:, 2, 1]) / s, 0.25 * s], -1)
-    options = torch.stack([w, x, y, z], 1)
-    return options[torch.arange(m.shape[0]), pick]
-
-
 def canonical_sphere(n: int, g: torch.Generator) -> tuple[Tensor, Tensor, Tensor]:
     """Surfels tangent to the unit sphere: positions (n,3), frames (n,3,3) [t_u, t_v, normal]
     as columns, scales (n,2) ~ the mean nearest-neighbour spacing (with mild anisotropy)."""
@@ -147,4 +130,4 @@ def instance_scene(n_instances: int, n_surfels: int, width: int, height: int, se
     ) if m else None  # type: ignore[return-value]
 
 
-__all__ = ["BenchScene", "instance_scene", "grid_shape", "canonical_sphere", "matrix_to_quaternion"]
+__all__ = ["BenchScene", "instance_scene", "grid_shape", "canonical_sphere", "fibonacci_sphere"]

@@ -73,6 +73,11 @@ def typical_instance_size_px(scene: MultiInstanceScene) -> float:
     return float(np.median(np.sqrt(scene.visible_masks.reshape(scene.J, -1).sum(1))))
 
 
+def shape_start_step(model_cfg: DictConfig, max_steps: int) -> int:
+    """The step at which the surfels' shape is released (model.shape_start_fraction of the run)."""
+    return int(round(float(model_cfg.get("shape_start_fraction", 0.0)) * max_steps))
+
+
 def system_config(model_cfg: DictConfig, max_steps: int, seed: int, object_px: float = 0.0) -> SystemConfig:
     scale = schedule_scale(model_cfg, max_steps)
     blur_px = float(model_cfg.coarse_to_fine.sigma_rel) * object_px
@@ -84,7 +89,7 @@ def system_config(model_cfg: DictConfig, max_steps: int, seed: int, object_px: f
         loss_weights={k: float(v) for k, v in model_cfg.loss.weights.items()},
         loss_start={k: int(round(v * scale)) for k, v in model_cfg.loss.start.items()},
         normal_depth=str(model_cfg.normal_depth),
-        shape_start_step=int(round(float(model_cfg.get("shape_start_fraction", 0.0)) * max_steps)),
+        shape_start_step=shape_start_step(model_cfg, max_steps),
         blur_start_px=float(blur_px),
         blur_until_step=int(round(float(model_cfg.coarse_to_fine.until_fraction) * max_steps)),
         coarse_translation_only=bool(model_cfg.coarse_to_fine.get("translation_only", False)),

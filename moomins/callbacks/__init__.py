@@ -59,8 +59,9 @@ def build_callbacks(cfg: DictConfig, scene: MultiInstanceScene, init: Any, out_d
         if config.mode != "off":
             # ADC's clock starts when the model releases the surfels' shape (model.
             # shape_start_fraction): its 2DGS schedule is scaled to the steps that remain.
-            shape_start = int(round(float(cfg.model.get("shape_start_fraction", 0.0)) * max_steps))
-            callbacks.append(DensityControl(config, max(max_steps - shape_start, 1)))
+            from moomins.pipeline import shape_start_step
+
+            callbacks.append(DensityControl(config, max(max_steps - shape_start_step(cfg.model, max_steps), 1)))
 
     removal_cfg = _plain(callbacks_cfg.get("instance_removal"))
     if removal_cfg and removal_cfg.get("enabled", True):

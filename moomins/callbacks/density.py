@@ -66,7 +66,7 @@ import lightning as L
 import torch
 from torch import Tensor
 
-from moomins.errors import ConfigError
+from moomins.errors import ConfigError, reject_unknown_keys
 from moomins.models import optim_ops
 from moomins.rasterizers.projection import quaternion_to_matrix
 
@@ -362,10 +362,7 @@ def _log_metrics(system: Any, metrics: dict[str, float], step: int) -> None:
 def density_config(cfg: Any, seed: int = 0) -> DensityConfig:
     """A :class:`DensityConfig` from the ``callbacks.adc`` mapping (unknown keys are an error)."""
     values = dict(cfg or {})
-    known = set(DensityConfig.__dataclass_fields__)
-    unknown = set(values) - known - {"enabled"}
-    if unknown:
-        raise ConfigError(f"callbacks.adc: unknown keys {sorted(unknown)}; known: {sorted(known)}")
+    reject_unknown_keys("callbacks.adc", values, DensityConfig, also_allowed=("enabled",))
     if values.pop("enabled", True) is False:
         values["mode"] = "off"
     values.setdefault("seed", seed)

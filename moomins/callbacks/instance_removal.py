@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from moomins.errors import ConfigError
+from moomins.errors import ConfigError, reject_unknown_keys
 
 log = logging.getLogger("moomins")
 
@@ -239,10 +239,7 @@ def removal_steps(config: RemovalConfig, max_steps: int) -> set[int]:
 def removal_config(cfg: Any) -> RemovalConfig:
     """A :class:`RemovalConfig` from the ``callbacks.instance_removal`` mapping."""
     values = dict(cfg or {})
-    unknown = set(values) - set(RemovalConfig.__dataclass_fields__)
-    if unknown:
-        raise ConfigError(f"callbacks.instance_removal: unknown keys {sorted(unknown)}; "
-                          f"known: {sorted(RemovalConfig.__dataclass_fields__)}")
+    reject_unknown_keys("callbacks.instance_removal", values, RemovalConfig)
     for key in ("at_fractions", "steps"):
         if key in values:
             values[key] = tuple(values[key] or ())

@@ -131,13 +131,10 @@ def _log_scalars(system: Any, stage: str, out: dict[str, Any]) -> None:
 
 def mesh_options(cfg: Any) -> MeshOptions:
     """:class:`MeshOptions` from the ``callbacks.mesh_eval.mesh`` mapping."""
-    from moomins.errors import ConfigError
+    from moomins.errors import reject_unknown_keys
 
     values = dict(cfg or {})
-    unknown = set(values) - set(MeshOptions.__dataclass_fields__)
-    if unknown:
-        raise ConfigError(f"callbacks.mesh_eval.mesh: unknown keys {sorted(unknown)}; "
-                          f"known: {sorted(MeshOptions.__dataclass_fields__)}")
+    reject_unknown_keys("callbacks.mesh_eval.mesh", values, MeshOptions)
     return MeshOptions(**values)
 
 

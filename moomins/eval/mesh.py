@@ -35,6 +35,7 @@ from torch import Tensor
 
 from moomins.eval.tsdf import extract_surface, fuse, largest_component
 from moomins.geometry import matrix_to_quaternion
+from moomins.models.initialisers import fibonacci_sphere as sphere_directions
 
 log = logging.getLogger("moomins")
 
@@ -67,12 +68,8 @@ class MeshResult:
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:
-    """(n,3) unit vectors spread evenly over the sphere (golden-angle spiral)."""
-    i = np.arange(n) + 0.5
-    z = 1.0 - 2.0 * i / n
-    r = np.sqrt(np.clip(1.0 - z * z, 0.0, 1.0))
-    phi = i * math.pi * (3.0 - math.sqrt(5.0))
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    """(n,3) unit vectors spread evenly over the sphere (the sphere initialiser's spiral), numpy."""
+    return sphere_directions(n, torch.float64).numpy()
 
 
 def look_at(eye: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

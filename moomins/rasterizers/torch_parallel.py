@@ -142,14 +142,14 @@ class IntraOpGate:
         for t in tensors:
             if t.requires_grad:
                 self._pending += 1
-                t = _Restore.apply(t, self)
+                t = _OnBackward.apply(t, self._restore)
             out.append(t)
         return tuple(out)
 
     def outputs(self, *tensors: torch.Tensor) -> tuple[torch.Tensor, ...]:
         if not self.active:
             return tensors
-        return tuple(_Single.apply(t, self) if t.requires_grad else t for t in tensors)
+        return tuple(_OnBackward.apply(t, self._single) if t.requires_grad else t for t in tensors)
 
     def watch(self, leaf: torch.Tensor) -> None:
         if self.active and leaf.requires_grad:
@@ -185,27 +185,18 @@ class IntraOpGate:
                 torch.set_num_threads(_GATE_STATE["saved"])
 
 
-class _Single(torch.autograd.Function):
+class _OnBackward(torch.autograd.Function):
+    """Identity whose backward first calls ``action`` (the gate's _single or _restore): marks the
+    point of the backward graph where the intra-op thread count must change."""
+
     @staticmethod
-    def forward(ctx: Any, x: torch.Tensor, gate: IntraOpGate) -> torch.Tensor:
-        ctx.gate = gate
+    def forward(ctx: Any, x: torch.Tensor, action: Callable[[], None]) -> torch.Tensor:
+        ctx.action = action
         return x.view_as(x)
 
     @staticmethod
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[Optional[torch.Tensor], None]:
-        ctx.gate._single()
-        return grad, None
-
-
-class _Restore(torch.autograd.Function):
-    @staticmethod
-    def forward(ctx: Any, x: torch.Tensor, gate: IntraOpGate) -> torch.Tensor:
-        ctx.gate = gate
-        return x.view_as(x)
-
-    @staticmethod
-    def backward(ctx: Any, grad: torch.Tensor) -> tuple[Optional[torch.Tensor], None]:
-        ctx.gate._restore()
+        ctx.action()
         return grad, None
 
 

@@ -19,12 +19,13 @@ per-pair alpha >= 1/255 and depth >= near mask), ``rel_err``.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 from typing import Callable, Optional
 
 import torch
 from torch import Tensor
+
+from moomins.geometry import matrix_to_quaternion
 
 
 @dataclass
@@ -77,27 +78,6 @@ def _random_quats(g: torch.Generator, n: int) -> Tensor:
     return q * (0.5 + torch.rand(n, 1, generator=g, dtype=torch.float64))  # not normalised
 
 
-def _quat_from_matrix(rot: Tensor) -> Tensor:
-    """(n,3,3) rotations -> (n,4) wxyz (Shepperd's method, enough for tests)."""
-    out = []
-    for r in rot:
-        tr = float(r[0, 0] + r[1, 1] + r[2, 2])
-        if tr > 0:
-            s = math.sqrt(tr + 1.0) * 2
-            q = [0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s]
-        elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-            s = math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2]) * 2
-            q = [(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s]
-        elif r[1, 1] > r[2, 2]:
-            s = math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2]) * 2
-            q = [(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s]
-        else:
-            s = math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1]) * 2
-            q = [(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s]
-        out.append(torch.tensor([float(v) for v in q], dtype=torch.float64))
-    return torch.stack(out)
-
-
 def quats_with_normal(normals: Tensor, g: torch.Generator) -> Tensor:
     """Quaternions whose third rotation column is ``normals`` (n,3), random spin about it."""
     n = normals / normals.norm(dim=-1, keepdim=True)
@@ -105,7 +85,7 @@ def quats_with_normal(normals: Tensor, g: torch.Generator) -> Tensor:
     t_u = torch.linalg.cross(n, helper, dim=-1)
     t_u = t_u / t_u.norm(dim=-1, keepdim=True)
     t_v = torch.linalg.cross(n, t_u, dim=-1)
-    return _quat_from_matrix(torch.stack([t_u, t_v, n], -1))
+    return matrix_to_quaternion(torch.stack([t_u, t_v, n], -1))
 
 
 def _base(g: torch.Generator, n: int, width: int, height: int, focal: float, margin: float = 0.0,

@@ -26,19 +26,11 @@ from moomins.models.illumination import Illumination
 from moomins.models.poses import InstancePoses
 from moomins.models.surfels import CanonicalSurfels
 from moomins.models.system import LearningRates, MooMInsSystem, SystemConfig
+from moomins.rasterizers import resolve_name
 from moomins.registry import INITIALISERS, SURFEL_INITIALISERS
 from moomins.scene import MultiInstanceScene
 
 log = logging.getLogger("moomins")
-
-
-def resolve_backend_name(name: str) -> str:
-    """The concrete backend for ``rasterizer=auto`` (gsplat > cpu > torch), logged once."""
-    if name != "auto":
-        return name
-    from moomins.rasterizers.auto import choose_backend
-
-    return choose_backend()
 
 
 def schedule_scale(model_cfg: DictConfig, max_steps: int) -> float:
@@ -121,7 +113,7 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
         K=torch.as_tensor(scene.K).float(),
         width=scene.width,
         height=scene.height,
-        rasterizer=resolve_backend_name(str(cfg.rasterizer.name)),
+        rasterizer=resolve_name(str(cfg.rasterizer.name)),
         config=system_config(cfg.model, int(cfg.trainer.max_steps), seed, typical_instance_size_px(scene)),
     )
     hull = str(cfg.model.surfels.get("geometry", "init")) == "hull"

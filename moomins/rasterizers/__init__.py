@@ -5,6 +5,6 @@ CUDA, ``torch_backend``), "cpu" (compiled C++/OpenMP, ``cpu/``), "gsplat" (CUDA,
 ``gsplat_backend``) or "auto" (``auto.choose_backend``: the fastest that runs here).
 """
 
-from moomins.rasterizers.base import RasterOutput, Rasterizer, get_rasterizer
+from moomins.rasterizers.base import RasterInputs, RasterOutput, Rasterizer, get_rasterizer, resolve_name
 
-__all__ = ["RasterOutput", "Rasterizer", "get_rasterizer"]
+__all__ = ["RasterInputs", "RasterOutput", "Rasterizer", "get_rasterizer", "resolve_name"]

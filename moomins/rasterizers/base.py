@@ -161,6 +161,49 @@ def ndc_from_pixels(centers: Tensor, width: int, height: int) -> Tensor:
     return (2.0 * centers + 1.0) / size - 1.0
 
 
+@dataclass(frozen=True)
+class RasterInputs:
+    """The arguments of one functional ``rasterize(...)`` call as one value (see the module
+    docstring for shapes and units). Backends, the model, tests and benchmarks share it; the
+    functional call stays the contract and this is an additional form of it."""
+
+    means: Tensor  # (M,3) camera frame
+    quats: Tensor  # (M,4) wxyz
+    scales: Tensor  # (M,2) linear
+    opacities: Tensor  # (M,) in [0, 1]
+    features: Tensor  # (M,D)
+    K: Tensor  # (3,3) OpenCV
+    width: int
+    height: int
+    background: Optional[Tensor] = None  # (D,) or None
+    near: float = 0.01
+    far: float = 1e10
+
+    def args(self) -> tuple:
+        """The positional arguments of ``rasterize(...)`` in contract order."""
+        return (self.means, self.quats, self.scales, self.opacities, self.features, self.K,
+                self.width, self.height)
+
+    def kwargs(self) -> dict[str, Any]:
+        """The keyword arguments of ``rasterize(...)``."""
+        return {"background": self.background, "near": self.near, "far": self.far}
+
+    def render(self, rasterize: "Rasterizer") -> RasterOutput:
+        """``rasterize(*self.args(), **self.kwargs())``."""
+        return rasterize(*self.args(), **self.kwargs())
+
+
+def resolve_name(name: str) -> str:
+    """The concrete backend a rasterizer name stands for: "auto" becomes the fastest backend that
+    runs here (``auto.choose_backend``, chosen once and logged), any other name is itself. The one
+    place where "auto" is resolved."""
+    if name != "auto":
+        return name
+    from moomins.rasterizers.auto import choose_backend
+
+    return choose_backend()
+
+
 def get_rasterizer(name: str) -> Rasterizer:
     """The backend registered as ``name`` ("torch", "cpu", "gsplat" or "auto").
 
@@ -170,8 +213,4 @@ def get_rasterizer(name: str) -> Rasterizer:
     """
     from moomins.registry import RASTERIZERS
 
-    if name == "auto":
-        from moomins.rasterizers.auto import choose_backend
-
-        name = choose_backend()
-    return RASTERIZERS.get(name)
+    return RASTERIZERS.get(resolve_name(name))

@@ -138,10 +138,14 @@ RASTERIZERS = Registry(
     "moomins.rasterizers",
     ("moomins.rasterizers.torch_backend", "moomins.rasterizers.cpu", "moomins.rasterizers.gsplat_backend"),
 )
-SEGMENTERS = Registry("segmenter", "moomins.segmenters", ("moomins.init.segmentation",))
+SEGMENTERS = Registry("segmenter", "moomins.segmenters", ("moomins.init.segmentation.segmenters",))
 # Scene initialisers give the starting poses and geometry (gt_noise, sfm, sfm_plain); surfel
 # initialisers turn a geometry (a sphere, a coloured point cloud) into canonical surfels.
-INITIALISERS = Registry("initialiser", "moomins.initialisers", ("moomins.init.gt_noise", "moomins.init.sfm"))
+INITIALISERS = Registry(
+    "initialiser",
+    "moomins.initialisers",
+    ("moomins.init.priors.gt_noise", "moomins.init.sfm.initialiser", "moomins.init.sfm.colmap_baseline"),
+)
 SURFEL_INITIALISERS = Registry(
     "surfel initialiser", "moomins.surfel_initialisers", ("moomins.models.initialisers",)
 )

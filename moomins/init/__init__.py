@@ -1,13 +1,15 @@
 """moomins.init: everything before the optimisation — instance masks and initial values.
 
-Segmentation (registry ``SEGMENTERS``, :mod:`.segmentation`): ``gt``, ``files``
-(:mod:`.mask_files`), ``classical`` (:mod:`.classical`), ``sam3`` (:mod:`.sam3`).
-
-Scene initialisers (registry ``INITIALISERS``; each returns an :class:`.base.Initialisation`):
-``gt_noise`` (:mod:`.gt_noise`), ``sfm`` and ``sfm_plain`` (:mod:`.sfm`), built from
-:mod:`.features` (crop SIFT, simulated views, colour layouts), :mod:`.matching` (appearance-gated
-matching), :mod:`.colmap` (database and mapper), :mod:`.model` (the SfM state and bundle
-adjustment), :mod:`.flip` (depth-flip evidence), :mod:`.pnp` (registration by 2D-3D matching),
-:mod:`.merge` (models sharing instances), :mod:`.guess` (poses for the rest), :mod:`.scale`
-(metric priors), :mod:`.plain` (COLMAP's own pipeline, the baseline) and :mod:`.report`.
+- :mod:`.segmentation`: the segmenters (registry ``SEGMENTERS``) and ``segment()``: ``gt``,
+  ``files`` (:mod:`.segmentation.files`), ``classical`` (:mod:`.segmentation.classical`) and
+  ``sam3`` (:mod:`.segmentation.sam3`), their masks made disjoint (:mod:`.segmentation.segmenters`).
+- :mod:`.sfm`: the structure-from-motion initialisers ``sfm`` (:mod:`.sfm.initialiser`) and
+  ``sfm_plain`` (:mod:`.sfm.colmap_baseline`) and their steps (features, matching, COLMAP,
+  the reconstruction and its bundle adjustment, depth flip, PnP, merging, poses for the
+  unregistered instances, metric scale, report; the package docstring maps them).
+- :mod:`.priors`: ``gt_noise`` (:mod:`.priors.gt_noise`, noisy ground truth and a sphere) and
+  the visual hull (:mod:`.priors.visual_hull`), a geometry carved from the masks.
+- :mod:`.base`: :class:`~.base.Initialisation`, what every scene initialiser (registry
+  ``INITIALISERS``) returns.
+- :mod:`.colour`: the Lab conversion the classical segmenter and the SfM features share.
 """

@@ -9,8 +9,10 @@ from moomins.errors import ConfigError
 _MISSING = object()
 
 
-def to_dict(cfg: Mapping[str, Any] | Any) -> dict[str, Any]:
-    """A plain dict of ``cfg`` (a dict or an OmegaConf DictConfig, interpolations resolved)."""
+def to_dict(cfg: Mapping[str, Any] | Any, group: str = "data") -> dict[str, Any]:
+    """A plain dict of ``cfg`` (a dict or an OmegaConf DictConfig, interpolations resolved);
+    None is empty. ``group`` names the config node in the error for anything else (the
+    segmenter and the initialisers read their groups with this too)."""
     if cfg is None:
         return {}
     try:
@@ -21,7 +23,7 @@ def to_dict(cfg: Mapping[str, Any] | Any) -> dict[str, Any]:
     except ImportError:  # omegaconf is a dependency, but plain dicts need nothing
         pass
     if not isinstance(cfg, Mapping):
-        raise ConfigError(f"the data config must be a mapping, got {type(cfg).__name__}")
+        raise ConfigError(f"the {group} config must be a mapping, got {type(cfg).__name__}")
     return dict(cfg)
 
 

@@ -36,6 +36,7 @@ import numpy as np
 from scipy import ndimage
 
 from moomins.errors import SceneError
+from moomins.init.colour import to_lab
 
 
 @dataclass
@@ -100,13 +101,6 @@ class ClassicalResult:
 
 
 # ---------------------------------------------------------------------- colour
-def _to_lab(image: np.ndarray) -> np.ndarray:
-    """(H, W, 3) Lab (L 0..100) for colour, (H, W, 1) L for grey images; float32."""
-    if image.shape[2] == 1:
-        return (image * 100.0).astype(np.float32)
-    return cv2.cvtColor(np.ascontiguousarray(image, dtype=np.float32), cv2.COLOR_RGB2LAB)
-
-
 def _design(xs: np.ndarray, ys: np.ndarray, degree: int) -> np.ndarray:
     """Polynomial features of the normalised pixel coordinates, (N, terms)."""
     columns = [np.ones_like(xs)]
@@ -289,7 +283,7 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
     options = options or ClassicalOptions()
     H, W = image.shape[:2]
     scale = W / 640.0
-    lab = _to_lab(image)
+    lab = to_lab(image)
     strip = max(2, int(round(options.border * min(H, W))))
     seed = np.zeros((H, W), bool)
     seed[:strip], seed[-strip:], seed[:, :strip], seed[:, -strip:] = True, True, True, True

@@ -13,10 +13,11 @@ turned into a ``pycolmap.Reconstruction`` for bundle adjustment and read back. C
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
-from moomins.init.features import InstanceFeatures
+from moomins.init.sfm.features import InstanceFeatures
 
 COLMAP_OFFSET = 0.5
 
@@ -108,6 +109,16 @@ def reprojection_errors(model: SfMModel, K: np.ndarray, features: list[InstanceF
 
 
 # ---------------------------------------------------------------------- pycolmap bridge
+def pose_arrays(pose: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(R (3,3), t (3,)) float64 of a ``pycolmap.Rigid3d`` (a ``cam_from_world``: T_c_o)."""
+    return np.asarray(pose.rotation.matrix(), np.float64), np.asarray(pose.translation, np.float64)
+
+
+def instance_name(j: int) -> str:
+    """The image name of instance j in COLMAP's database and reconstructions."""
+    return f"instance_{j:05d}"
+
+
 def colmap_camera(K: np.ndarray, width: int, height: int):
     """The shared PINHOLE camera (intrinsics fixed: the photo is calibrated)."""
     import pycolmap
@@ -125,8 +136,7 @@ def from_reconstruction(reconstruction, instance_of_name: dict[str, int], source
             continue
         j = instance_of_name[image.name]
         pose = image.cam_from_world()
-        R[j] = np.asarray(pose.rotation.matrix(), np.float64)
-        t[j] = np.asarray(pose.translation, np.float64)
+        R[j], t[j] = pose_arrays(pose)
         image_instance[image_id] = j
     points, colours, op, oi, ok = [], [], [], [], []
     for p_index, (point_id, point) in enumerate(reconstruction.points3D.items()):
@@ -154,7 +164,7 @@ def to_reconstruction(model: SfMModel, K: np.ndarray, width: int, height: int,
     image_id = {}
     for n, j in enumerate(model.instances, start=1):
         xy = features[j].xy + COLMAP_OFFSET
-        image = pycolmap.Image(name=f"instance_{j:05d}", keypoints=xy.astype(np.float64),
+        image = pycolmap.Image(name=instance_name(j), keypoints=xy.astype(np.float64),
                                camera_id=1, image_id=n)
         pose = pycolmap.Rigid3d(np.c_[model.R[j], model.t[j]])
         reconstruction.add_image_with_trivial_frame(image, pose)
@@ -195,8 +205,7 @@ def bundle_adjust(model: SfMModel, K: np.ndarray, width: int, height: int,
     out = model.copy()
     for j, n in image_id.items():
         pose = reconstruction.images[n].cam_from_world()
-        out.R[j] = np.asarray(pose.rotation.matrix(), np.float64)
-        out.t[j] = np.asarray(pose.translation, np.float64)
+        out.R[j], out.t[j] = pose_arrays(pose)
     # COLMAP may delete a point during the adjustment (e.g. one that ends behind a camera).
     kept = np.array([reconstruction.exists_point3D(i) for i in point_ids], bool)
     out.points = np.array([reconstruction.points3D[i].xyz if k else out.points[n]

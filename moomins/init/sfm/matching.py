@@ -7,7 +7,7 @@ faces is consistent with SOME epipolar geometry â€” that of the symmetric pose â
 verification cannot reject it. The faces differ in colour, but the colour right at a keypoint
 is often the shared white or black of the pattern (a mean-colour gate at the keypoint kept
 66 % correct matches at best); the colour LAYOUT around it at the scale of a face
-(:mod:`moomins.init.features`) is not: on a 40-die scene, 86 % of the wrong SIFT matches
+(:mod:`moomins.init.sfm.features`) is not: on a 40-die scene, 86 % of the wrong SIFT matches
 (ratio 0.8) paired different faces; plain SIFT matching (ratio 0.8) gave 52 % correct
 candidate matches, the layout gate at ratio 0.9 gives 91 % (97 % after COLMAP's verification)
 and more correct matches in all (7540 against 6904).
@@ -26,7 +26,7 @@ from itertools import combinations
 
 import numpy as np
 
-from moomins.init.features import InstanceFeatures
+from moomins.init.sfm.features import InstanceFeatures
 
 
 @dataclass
@@ -45,7 +45,7 @@ class MatchOptions:
     duplicate_px: float = 1.0
 
 
-def _context_vectors(features: InstanceFeatures) -> np.ndarray | None:
+def context_vectors(features: InstanceFeatures) -> np.ndarray | None:
     """(N, D) vectors whose Euclidean distance / sqrt(cells) is the RMS context difference."""
     if features.context is None or not len(features):
         return None
@@ -109,15 +109,15 @@ def match_pair(a: InstanceFeatures, b: InstanceFeatures, options: MatchOptions,
                blocks: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """(M, 2) int64 indices (into a, into b) of the appearance-filtered matches.
 
-    Keypoints of simulated views (``view`` > 0, :mod:`moomins.init.features`) are matched only
+    Keypoints of simulated views (``view`` > 0, :mod:`moomins.init.sfm.features`) are matched only
     against original ones (in both directions), and every match is expressed with the
     representative keypoint of its location (``rep``), so that one location is one keypoint.
     similarity: a.descriptors @ b.descriptors.T when the caller has it already; blocks: with
     simulated views, (a originals @ b all, b originals @ a all) instead."""
     if len(a) < 2 or len(b) < 2:
         return np.zeros((0, 2), np.int64)
-    ctx_a = _context_vectors(a) if ctx_a is None else ctx_a
-    ctx_b = _context_vectors(b) if ctx_b is None else ctx_b
+    ctx_a = context_vectors(a) if ctx_a is None else ctx_a
+    ctx_b = context_vectors(b) if ctx_b is None else ctx_b
     if not (_simulated(a) or _simulated(b)):
         if similarity is None:
             similarity = a.descriptors @ b.descriptors.T
@@ -169,7 +169,7 @@ def match_all(features: list[InstanceFeatures], options: MatchOptions | None = N
               pairs: list[tuple[int, int]] | None = None) -> dict[tuple[int, int], np.ndarray]:
     """Matches of every pair (i < j) with at least ``min_matches``: {(i, j): (M, 2)}."""
     options = options or MatchOptions()
-    contexts = [_context_vectors(f) for f in features]
+    contexts = [context_vectors(f) for f in features]
     if pairs is None:
         pairs = list(combinations(range(len(features)), 2))
     by_first: dict[int, list[int]] = {}

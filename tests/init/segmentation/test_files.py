@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from moomins.errors import SceneError
-from moomins.init.mask_files import decode_rle, decode_rle_counts, read_mask_source
+from moomins.init.segmentation.files import decode_rle, decode_rle_counts, read_mask_source
 from moomins.init.segmentation import segment
 from moomins.scene import MultiInstanceScene
 
@@ -99,7 +99,7 @@ def test_coco_json_png_folder_and_label_image_give_the_same_masks(tmp_path) -> N
 
 
 def test_coco_polygons_fill_the_pixel_centres_inside() -> None:
-    from moomins.init.mask_files import _polygons
+    from moomins.init.segmentation.files import _polygons
 
     square = _polygons([[2.0, 2.0, 8.0, 2.0, 8.0, 6.0, 2.0, 6.0]], H, W, "test")
     # Continuous corners (2, 2)-(8, 6): pixel centres x+0.5 in [2, 8] → columns 2..7, rows 2..5.

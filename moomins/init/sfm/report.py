@@ -1,4 +1,5 @@
-"""The ground-truth part of an initialisation's report: how good are the initial poses?
+"""The initialisation's report: the timings of its stages, and with ground truth how good the
+initial poses are.
 
 Rotation errors are per instance after the Sim(3) alignment of the evaluation
 (:func:`moomins.eval.poses.pose_errors`, evo's APE), once over all instances (what the run's
@@ -9,12 +10,18 @@ refinement's convergence radius in the paper (Sec. 5.4).
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
 
 from moomins.eval.poses import pose_errors
 from moomins.scene import MultiInstanceScene
+
+
+def record_time(report: dict[str, Any], stage: str, started: float) -> None:
+    """``report["timings_s"][stage]``: seconds since ``started`` (``time.time()``), to the ms."""
+    report.setdefault("timings_s", {})[stage] = round(time.time() - started, 3)
 
 
 def summarise(rot_deg: np.ndarray) -> dict[str, Any]:

@@ -2,8 +2,8 @@
 
 Every instance is one image of ONE shared PINHOLE camera with the photo's K, held fixed (the
 photo is calibrated; refining focal length from objects 4-6 degrees wide only absorbs the
-weak-perspective ambiguity). Keypoints come from :mod:`moomins.init.features` in full-frame
-coordinates and matches from :mod:`moomins.init.matching`; they are written into a fresh
+weak-perspective ambiguity). Keypoints come from :mod:`moomins.init.sfm.features` in full-frame
+coordinates and matches from :mod:`moomins.init.sfm.matching`; they are written into a fresh
 database, verified with COLMAP's two-view geometry (essential / fundamental / homography),
 and mapped with the incremental pipeline. Every model COLMAP returns is kept.
 
@@ -19,7 +19,7 @@ Mapper options (:func:`mapper_options`), each changed from COLMAP's default for 
 - ``random_seed`` = the run's seed (also for the two-view RANSAC) and one thread: runs are
   reproducible. Under weak perspective some seeds end in a mirrored or distorted model;
   :class:`MapperSession` maps one database several times so that the caller can choose
-  (``init=sfm`` keeps the first run that passes the visibility test of :mod:`.flip`).
+  (``init=sfm`` keeps the first run that passes the visibility test of :mod:`.depth_flip`).
 
 ``plain=True`` (``init=sfm_plain``, the paper's variant) keeps COLMAP's defaults except what a
 fixed calibrated camera requires (the focal length and extra parameters are not refined), the
@@ -36,11 +36,12 @@ from typing import Any
 import numpy as np
 
 from moomins.errors import BackendUnavailableError
-from moomins.init.features import InstanceFeatures
-from moomins.init.model import COLMAP_OFFSET, SfMModel, colmap_camera, from_reconstruction
+from moomins.init.sfm.features import InstanceFeatures
+from moomins.init.sfm.reconstruction import COLMAP_OFFSET, SfMModel, colmap_camera, from_reconstruction, instance_name
 
 
-def _pycolmap() -> Any:
+def import_pycolmap() -> Any:
+    """The pycolmap module; BackendUnavailableError saying what to do when it is missing."""
     try:
         import pycolmap
     except ImportError:
@@ -64,7 +65,7 @@ class MapperSettings:
 
 def mapper_options(settings: MapperSettings, seed: int) -> Any:
     """IncrementalPipelineOptions (see the module docstring for every change)."""
-    pycolmap = _pycolmap()
+    pycolmap = import_pycolmap()
     options = pycolmap.IncrementalPipelineOptions()
     options.ba_refine_focal_length = False
     options.ba_refine_extra_params = False
@@ -87,16 +88,12 @@ def mapper_options(settings: MapperSettings, seed: int) -> Any:
     return options
 
 
-def instance_name(j: int) -> str:
-    return f"instance_{j:05d}"
-
-
 def write_database(path: Path, K: np.ndarray, width: int, height: int,
                    features: list[InstanceFeatures], matches: dict[tuple[int, int], np.ndarray],
                    seed: int = 0) -> tuple[dict[tuple[int, int], np.ndarray], dict[str, int]]:
     """Fresh database with one camera, an image per instance, keypoints, matches and verified
     two-view geometries. Returns the verified inlier matches and {image name: instance}."""
-    pycolmap = _pycolmap()
+    pycolmap = import_pycolmap()
     camera = colmap_camera(K, width, height)
     verified: dict[tuple[int, int], np.ndarray] = {}
     names = {}
@@ -126,7 +123,7 @@ class MapperSession:
     """A database written once (keypoints, matches, verified geometries) and mapped as often
     as needed: mapping runs with different seeds differ in their initial pair and in the
     order of registration, and under weak perspective some of them end distorted or mirrored
-    (see :mod:`moomins.init.flip`), so the caller may try several."""
+    (see :mod:`moomins.init.sfm.depth_flip`), so the caller may try several."""
 
     def __init__(self, K: np.ndarray, width: int, height: int, features: list[InstanceFeatures],
                  matches: dict[tuple[int, int], np.ndarray], seed: int = 0,
@@ -139,7 +136,7 @@ class MapperSession:
 
     def map(self, settings: MapperSettings, seed: int) -> list[SfMModel]:
         """Every model of one incremental mapping run (largest first)."""
-        pycolmap = _pycolmap()
+        pycolmap = import_pycolmap()
         if not self.verified:
             return []
         out = self.root / f"sparse_{self.runs}"
@@ -160,11 +157,3 @@ class MapperSession:
 
     def __exit__(self, *args: object) -> None:
         self.close()
-
-
-def run_mapper(K: np.ndarray, width: int, height: int, features: list[InstanceFeatures],
-               matches: dict[tuple[int, int], np.ndarray], settings: MapperSettings, seed: int,
-               work_dir: Path | None = None) -> tuple[list[SfMModel], dict[tuple[int, int], np.ndarray]]:
-    """Every model of one COLMAP incremental mapping (largest first) and the verified matches."""
-    with MapperSession(K, width, height, features, matches, seed, work_dir) as session:
-        return session.map(settings, seed), session.verified

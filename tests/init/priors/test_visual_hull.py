@@ -1,4 +1,4 @@
-"""Visual hull carving (moomins.init.hull) and photo-painted albedo on analytic silhouettes."""
+"""Visual hull carving (moomins.init.priors.visual_hull) and photo-painted albedo on analytic silhouettes."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from moomins.geometry import quaternion_to_matrix
-from moomins.init.hull import carve_visual_hull, surfels_on_mesh
+from moomins.init.priors.visual_hull import carve_visual_hull, surfels_on_mesh
 from moomins.models.initialisers import project_albedo, sphere_surfels
 
 AXES = np.array([30.0, 18.0, 12.0])  # an ellipsoid: its silhouettes depend on the pose

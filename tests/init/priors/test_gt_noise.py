@@ -7,7 +7,7 @@ import pytest
 
 from moomins.errors import ConfigError
 from moomins.geometry import rotation_angle_deg
-from moomins.init.gt_noise import gt_noise_initialisation, silhouette_radius
+from moomins.init.priors.gt_noise import gt_noise_initialisation, silhouette_radius
 from moomins.scene import MultiInstanceScene
 
 H, W, F = 120, 200, 250.0

@@ -2,7 +2,7 @@
 
 COLMAP returns several models when the view graph falls apart (objects lying on different
 faces see different sides of the object). Once instances of a smaller model B have been
-registered into the reference model A by PnP (:mod:`moomins.init.pnp`), the two models share
+registered into the reference model A by PnP (:mod:`.pnp`), the two models share
 those instances and the similarity X_A = s Q X_B + tau between their object frames follows
 from the shared virtual cameras: Q is the chordal mean of R_A,j^T R_B,j, and s, tau the least
 squares fit of the camera centres C_A,j = s Q C_B,j + tau. The shared cameras must agree on Q
@@ -15,13 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from moomins.init.model import SfMModel
-
-
-def _rotation_mean(rotations: list[np.ndarray]) -> np.ndarray:
-    U, _, Vt = np.linalg.svd(np.sum(rotations, axis=0))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
+from moomins.init.sfm.reconstruction import SfMModel
+from moomins.init.sfm.unregistered import chordal_mean
 
 
 def _angle_deg(R: np.ndarray) -> float:
@@ -36,7 +31,7 @@ def similarity_from_shared(a: SfMModel, b: SfMModel, max_rotation_deg: float = 1
     if len(shared) < 2:
         return None
     relative = [a.R[j].T @ b.R[j] for j in shared]
-    Q = _rotation_mean(relative)
+    Q = chordal_mean(relative)
     worst = max(_angle_deg(Q.T @ r) for r in relative)
     if worst > max_rotation_deg:
         return None

@@ -1,23 +1,10 @@
-"""The segmenters: a scene (with or without masks) → the same scene with instance masks.
+"""``segment()``: a scene → the same scene with instance masks, by the segmenter ``cfg.name``.
 
-Every segmenter is ``f(scene, cfg) -> MultiInstanceScene`` registered in ``SEGMENTERS``:
-
-- ``gt``: keep the masks the reader loaded (ground truth for BOP and synthetic scenes);
-- ``files``: masks from ``cfg.path`` (a PNG per instance, a label image or COCO RLE/polygon
-  JSON; see :mod:`moomins.init.mask_files`), optional ``cfg.amodal`` in the same format;
-- ``classical``: offline segmentation of objects on a plain support (:mod:`moomins.init.classical`);
-- ``sam3``: SAM 3 prompted with ``cfg.prompt`` from the local ``cfg.checkpoint`` (:mod:`moomins.init.sam3`).
-
-The returned scene has new masks (``scene.with_masks``, which drops GT poses: the instances are
-in another order). Amodal masks equal the visible ones unless given. Overlapping masks are made
-disjoint (a pixel goes to the mask of higher score, or the smaller mask) and empty ones
-dropped. Instance ids: ``classical`` numbers its instances 0..J-1 in raster order of their
-centroids (top to bottom, then left to right); ``files`` keeps the files' ids (file position,
-label value, COCO ``id``); ``sam3`` numbers by descending score. Evaluation matches the new
-masks to the GT ones by IoU against the ORIGINAL scene (:func:`moomins.eval.correspondence.match_by_iou`).
-
-The report of a run (what was found, fragments rejected, overlaps resolved) is returned by
-:func:`segment` and appended, one line, to the scene's ``notes``.
+The built-in segmenters (``gt``, ``files``, ``classical``, ``sam3``; the package docstring
+says what each does) are adapters from their module's masks to :func:`finish`, which makes the
+masks disjoint (:func:`make_disjoint`), drops empty ones and puts them into the scene. Each
+is registered in ``SEGMENTERS`` as ``f(scene, cfg) -> MultiInstanceScene``; :func:`segment`
+also returns the segmenter's report.
 """
 
 from __future__ import annotations
@@ -26,24 +13,12 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from moomins.datamodules.readers.options import to_dict
 from moomins.errors import ConfigError, SceneError
-from moomins.init.classical import ClassicalOptions, segment_classical
-from moomins.init.mask_files import read_mask_source
+from moomins.init.segmentation.classical import ClassicalOptions, segment_classical
+from moomins.init.segmentation.files import read_mask_source
 from moomins.registry import SEGMENTERS
 from moomins.scene import MultiInstanceScene
-
-
-def _cfg(cfg: Any) -> dict[str, Any]:
-    if cfg is None:
-        return {}
-    if hasattr(cfg, "items") and not isinstance(cfg, dict):
-        try:
-            from omegaconf import OmegaConf
-
-            return dict(OmegaConf.to_container(cfg, resolve=True))  # type: ignore[arg-type]
-        except (ImportError, ValueError):
-            return dict(cfg.items())
-    return dict(cfg)
 
 
 def make_disjoint(masks: np.ndarray, priority: np.ndarray | None = None) -> tuple[np.ndarray, int]:
@@ -134,7 +109,7 @@ def _classical(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[Multi
 
 
 def _sam3(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[MultiInstanceScene, dict[str, Any]]:
-    from moomins.init.sam3 import run_sam3
+    from moomins.init.segmentation.sam3 import run_sam3
 
     masks, scores = run_sam3(scene.image, str(cfg.get("prompt") or ""), cfg.get("checkpoint"),
                              str(cfg.get("device", "auto")), float(cfg.get("confidence", 0.5)))
@@ -154,7 +129,7 @@ _IMPLEMENTATIONS = {"gt": _gt, "files": _files, "classical": _classical, "sam3":
 
 def segment(scene: MultiInstanceScene, cfg: Mapping[str, Any] | Any) -> tuple[MultiInstanceScene, dict[str, Any]]:
     """Run the segmenter ``cfg.name`` on ``scene``: (scene with masks, report)."""
-    cfg = _cfg(cfg)
+    cfg = to_dict(cfg, "segmenter")
     name = str(cfg.get("name", "gt"))
     if name in _IMPLEMENTATIONS:
         return _IMPLEMENTATIONS[name](scene, cfg)
@@ -165,7 +140,7 @@ def segment(scene: MultiInstanceScene, cfg: Mapping[str, Any] | Any) -> tuple[Mu
 
 def _register(name: str) -> None:
     def segmenter(scene: MultiInstanceScene, cfg: Mapping[str, Any] | Any) -> MultiInstanceScene:
-        return _IMPLEMENTATIONS[name](scene, _cfg(cfg))[0]
+        return _IMPLEMENTATIONS[name](scene, to_dict(cfg, "segmenter"))[0]
 
     segmenter.__name__ = f"segment_{name}"
     segmenter.__doc__ = f"segmenter={name} (see moomins.init.segmentation)."

@@ -14,7 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from moomins.init.features import InstanceFeatures
+from moomins.init.sfm.features import InstanceFeatures
 
 
 def mask_geometry(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -35,6 +35,8 @@ def rotation_about_optical_axis(angle: float) -> np.ndarray:
 
 
 def chordal_mean(rotations: list[np.ndarray]) -> np.ndarray:
+    """The rotation closest (Frobenius) to the sum of ``rotations``; the identity for none.
+    Also the frame rotation between merged models (:mod:`.merge`)."""
     if not rotations:
         return np.eye(3)
     U, _, Vt = np.linalg.svd(np.sum(rotations, axis=0))

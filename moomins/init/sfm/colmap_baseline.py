@@ -14,20 +14,28 @@ conf/init/sfm_plain.yaml):
 Everything else (SIFT peak threshold, ratio 0.8, cross check, ``min_model_size=10``,
 ``init_min_num_inliers=100``, ...) is COLMAP's default; ``mapper.*`` keys override mapper
 options for the "relaxed" variants. The largest model is the result; instances it does not
-register get the fallback guess of :mod:`moomins.init.guess` (flagged in the report).
+register get the fallback guess of :mod:`moomins.init.sfm.unregistered` (flagged in the report),
+as in ``init=sfm`` (:mod:`.finish`); there is no flip handling.
 """
 
 from __future__ import annotations
 
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, Mapping
 
 import cv2
 import numpy as np
 
-from moomins.init.colmap import MapperSettings, _pycolmap, instance_name, mapper_options
-from moomins.init.model import COLMAP_OFFSET, SfMModel, from_reconstruction
+from moomins.init.base import Initialisation
+from moomins.init.sfm.colmap import MapperSettings, import_pycolmap, mapper_options
+from moomins.init.sfm.config import check_scene, section
+from moomins.init.sfm.finish import finish_initialisation
+from moomins.init.sfm.reconstruction import COLMAP_OFFSET, SfMModel, from_reconstruction, instance_name
+from moomins.init.sfm.report import record_time
+from moomins.registry import INITIALISERS
+from moomins.scene import MultiInstanceScene
 
 
 def masked_images(image: np.ndarray, masks: np.ndarray, folder: Path) -> list[str]:
@@ -46,7 +54,7 @@ def masked_images(image: np.ndarray, masks: np.ndarray, folder: Path) -> list[st
 def run_plain(image: np.ndarray, K: np.ndarray, masks: np.ndarray, cfg: Mapping[str, Any],
               seed: int, work_dir: str | None = None) -> tuple[list[SfMModel], dict[str, Any]]:
     """COLMAP's own pipeline on the masked images: every model (largest first) and counts."""
-    pycolmap = _pycolmap()
+    pycolmap = import_pycolmap()
     H, W = image.shape[:2]
     with tempfile.TemporaryDirectory(prefix="moomins_sfm_plain_", dir=work_dir) as tmp:
         root = Path(tmp)
@@ -87,3 +95,20 @@ def run_plain(image: np.ndarray, K: np.ndarray, masks: np.ndarray, cfg: Mapping[
     stats = {"keypoints": keypoints, "verified_pairs": verified_pairs, "inlier_matches": inlier_matches,
              "keypoints_per_instance": keypoints / max(len(masks), 1)}
     return models, stats
+
+
+@INITIALISERS.register("sfm_plain")
+def sfm_plain_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any], seed: int = 0) -> Initialisation:
+    """The paper's plain COLMAP variant (module docstring)."""
+    check_scene(scene, "sfm_plain")
+    cfg = cfg if cfg is not None else {}
+    report: dict[str, Any] = {"stages": {}}
+    started = time.time()
+    plain_cfg = {"sift": section(cfg, "sift"), "mapper": section(cfg, "mapper"),
+                 "min_model_size": cfg.get("min_model_size", 10)}
+    models, stats = run_plain(scene.image, scene.K, scene.visible_masks, plain_cfg, seed, cfg.get("work_dir"))
+    record_time(report, "colmap", started)
+    report.update(stats)
+    report["models"] = [{"source": m.source, "instances": len(m.R), "points": m.num_points} for m in models]
+    report["stages"]["colmap"] = len(models[0].R) if models else 0
+    return finish_initialisation(scene, models[0] if models else None, None, {}, cfg, report, "sfm_plain")

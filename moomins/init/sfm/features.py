@@ -20,7 +20,7 @@ Per keypoint we keep, besides the RootSIFT descriptor, the mean Lab colour aroun
 colour LAYOUT around it (:func:`_context`: the blurred Lab colour on an oriented 4 x 4 grid of
 half-width ``context_object`` of the object's size). SIFT sees only intensity, and the faces of
 a textured object related by a symmetry of its shape share intensity patterns (the same
-numeral badge, the same stripes) but not colours; see :mod:`moomins.init.matching`.
+numeral badge, the same stripes) but not colours; see :mod:`moomins.init.sfm.matching`.
 
 Keypoints whose centre lies within ``erode_px`` of the silhouette are dropped: their descriptor
 mixes object and support (or the fill colour), which no other instance shares.
@@ -34,6 +34,7 @@ import cv2
 import numpy as np
 
 from moomins.errors import ConfigError
+from moomins.init.colour import to_lab
 
 
 @dataclass
@@ -87,12 +88,6 @@ class InstanceFeatures:
 
     def __len__(self) -> int:
         return int(len(self.xy))
-
-
-def _lab(image: np.ndarray) -> np.ndarray:
-    if image.shape[2] == 1:
-        return (image * 100.0).astype(np.float32)
-    return cv2.cvtColor(np.ascontiguousarray(image, dtype=np.float32), cv2.COLOR_RGB2LAB)
 
 
 def _root_sift(descriptors: np.ndarray) -> np.ndarray:
@@ -261,7 +256,7 @@ def _detect(view: np.ndarray, mask: np.ndarray, A: np.ndarray, sift: cv2.SIFT, o
     if limit and len(pts) > limit:
         keep = np.argsort(-response)[:limit]
         pts, sizes, angles, descriptors = pts[keep], sizes[keep], angles[keep], descriptors[keep]
-    lab = _lab(view)
+    lab = to_lab(view)
     colours = _window_means(lab, pts, options.colour_radius * 0.5 * sizes)
     context = _context(lab, pts, sizes, angles, options, object_size)
     M = A[:, :2]

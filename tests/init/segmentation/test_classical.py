@@ -1,25 +1,19 @@
-"""Segmenters: classical accuracy on a generated die scene, splitting, fragments, gt, sam3."""
+"""segmenter=classical: accuracy on a generated die scene, splitting, fragments, bad input."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from moomins.errors import BackendUnavailableError, ConfigError, SceneError
+from moomins.errors import ConfigError, SceneError
 from moomins.eval.correspondence import match_by_iou
-from moomins.init.classical import ClassicalOptions, segment_classical
-from moomins.init.segmentation import make_disjoint, segment
-from moomins.registry import SEGMENTERS
-from moomins.scene import MultiInstanceScene
+from moomins.init.segmentation import segment
+from moomins.init.segmentation.classical import ClassicalOptions, segment_classical
 
 
 def _iou(est: np.ndarray, gt: np.ndarray) -> np.ndarray:
     index, iou = match_by_iou(est, gt, one_to_one=True)
     return iou
-
-
-def test_every_segmenter_is_registered() -> None:
-    assert {"gt", "files", "classical", "sam3"} <= set(SEGMENTERS.names())
 
 
 def test_classical_segments_the_die_scene_with_mean_iou_above_0_9(die_scene) -> None:
@@ -75,34 +69,3 @@ def test_classical_on_a_blank_image_says_what_to_do() -> None:
 def test_classical_rejects_unknown_options() -> None:
     with pytest.raises(ConfigError, match="treshold"):
         ClassicalOptions.from_config({"name": "classical", "treshold": 3})
-
-
-def test_gt_keeps_the_scene_and_needs_masks(die_scene) -> None:
-    out, report = segment(die_scene, {"name": "gt"})
-    assert out is die_scene and report["instances"] == die_scene.J
-    bare = MultiInstanceScene(image=die_scene.image, K=die_scene.K,
-                              visible_masks=np.zeros((0,) + die_scene.visible_masks.shape[1:], bool),
-                              has_masks=False)
-    with pytest.raises(ConfigError, match="segmenter=classical"):
-        segment(bare, {"name": "gt"})
-
-
-def test_sam3_without_package_or_checkpoint_names_the_alternatives(tmp_path) -> None:
-    scene_like = MultiInstanceScene(image=np.zeros((20, 20, 3), np.float32), K=np.diag([10.0, 10.0, 1.0]),
-                                    visible_masks=np.zeros((0, 20, 20), bool), has_masks=False)
-    with pytest.raises(ConfigError, match="segmenter=classical"):
-        segment(scene_like, {"name": "sam3", "prompt": "a die", "checkpoint": None})
-    checkpoint = tmp_path / "sam3.pt"
-    checkpoint.write_bytes(b"0")
-    with pytest.raises(BackendUnavailableError, match="segmenter=classical"):
-        segment(scene_like, {"name": "sam3", "prompt": "a die", "checkpoint": str(checkpoint)})
-
-
-def test_make_disjoint_gives_shared_pixels_to_the_smaller_or_higher_priority_mask() -> None:
-    masks = np.zeros((2, 4, 4), bool)
-    masks[0, :, :3] = True
-    masks[1, :, 2:] = True
-    out, moved = make_disjoint(masks)
-    assert moved == 4 and not (out[0] & out[1]).any() and out[1][:, 2].all()
-    out, _ = make_disjoint(masks, priority=np.array([2.0, 1.0]))
-    assert out[0][:, 2].all()

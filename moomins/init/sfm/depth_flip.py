@@ -33,8 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from moomins.init.features import InstanceFeatures
-from moomins.init.model import SfMModel, bundle_adjust, reprojection_errors
+from moomins.init.sfm.features import InstanceFeatures
+from moomins.init.sfm.reconstruction import SfMModel, bundle_adjust, reprojection_errors
 
 def robust_centre(points: np.ndarray) -> np.ndarray:
     """The centre of the cloud: the midpoint of its 5-95 % extent per axis (a centroid

@@ -10,7 +10,7 @@ is accepted with at least ``min_inliers`` inliers and ``min_inlier_ratio`` of th
 
 With a model that covers the object, the points an instance sees are not coplanar, and its
 pose has no flip ambiguity (a rigid point set has one orthographic pose); the alternative pose
-of :func:`moomins.init.flip.flip_instance` is still refined and compared when the inlier
+of :func:`moomins.init.sfm.depth_flip.flip_instance` is still refined and compared when the inlier
 points are nearly planar.
 
 :func:`grow` alternates registration and bundle adjustment until no instance is added.
@@ -23,10 +23,11 @@ from typing import Any
 
 import numpy as np
 
-from moomins.init.features import InstanceFeatures
-from moomins.init.flip import flip_instance
-from moomins.init.matching import _context_vectors
-from moomins.init.model import COLMAP_OFFSET, SfMModel, bundle_adjust, colmap_camera, project, reprojection_errors
+from moomins.init.sfm.features import InstanceFeatures
+from moomins.init.sfm.depth_flip import flip_instance
+from moomins.init.sfm.matching import context_vectors
+from moomins.init.sfm.reconstruction import (COLMAP_OFFSET, SfMModel, bundle_adjust, colmap_camera, pose_arrays,
+                                             project, reprojection_errors)
 
 
 @dataclass
@@ -67,7 +68,7 @@ class PointIndex:
         self.descriptors = np.concatenate(
             [features[j].descriptors[k][None] for j, k in zip(model.obs_instance, model.obs_keypoint)]
         ) if len(model.obs_point) else np.zeros((0, 128), np.float32)
-        contexts = [_context_vectors(features[j]) for j in range(len(features))]
+        contexts = [context_vectors(features[j]) for j in range(len(features))]
         self.context = None
         if len(model.obs_point) and all(contexts[j] is not None for j in np.unique(model.obs_instance)):
             self.context = np.concatenate(
@@ -78,7 +79,7 @@ class PointIndex:
         if len(query) == 0 or len(self.point) < 2:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
         distance = np.sqrt(np.maximum(2.0 - 2.0 * query.descriptors @ self.descriptors.T, 0.0))
-        ctx = _context_vectors(query)
+        ctx = context_vectors(query)
         if options.context_max is not None and ctx is not None and self.context is not None:
             # Gate BEFORE the nearest neighbour: among the appearance-compatible observations.
             dc = np.sqrt(np.maximum((ctx ** 2).sum(1)[:, None] + (self.context ** 2).sum(1)[None]
@@ -108,6 +109,16 @@ def _planarity(X: np.ndarray) -> float:
     return float(s[-1] / max(s[0], 1e-12))
 
 
+def _refinement_options() -> Any:
+    """pycolmap's absolute-pose refinement with the intrinsics fixed (the photo is calibrated)."""
+    import pycolmap
+
+    refinement = pycolmap.AbsolutePoseRefinementOptions()
+    refinement.refine_focal_length = False
+    refinement.refine_extra_params = False
+    return refinement
+
+
 def absolute_pose(xy: np.ndarray, X: np.ndarray, K: np.ndarray, width: int, height: int,
                   options: PnPOptions, seed: int = 0) -> dict[str, Any] | None:
     """pycolmap's LO-RANSAC P3P + refinement; None when it fails."""
@@ -119,12 +130,9 @@ def absolute_pose(xy: np.ndarray, X: np.ndarray, K: np.ndarray, width: int, heig
     estimation = pycolmap.AbsolutePoseEstimationOptions()
     estimation.ransac.max_error = float(options.max_error)
     estimation.ransac.random_seed = int(seed)
-    refinement = pycolmap.AbsolutePoseRefinementOptions()
-    refinement.refine_focal_length = False
-    refinement.refine_extra_params = False
     result = pycolmap.estimate_and_refine_absolute_pose(
         np.ascontiguousarray(xy + COLMAP_OFFSET, np.float64), np.ascontiguousarray(X, np.float64),
-        camera, estimation, refinement)
+        camera, estimation, _refinement_options())
     return result
 
 
@@ -134,17 +142,14 @@ def _refine(xy: np.ndarray, X: np.ndarray, K: np.ndarray, width: int, height: in
     import pycolmap
 
     camera = colmap_camera(K, width, height)
-    refinement = pycolmap.AbsolutePoseRefinementOptions()
-    refinement.refine_focal_length = False
-    refinement.refine_extra_params = False
     pose = pycolmap.Rigid3d(np.c_[R, t])
     mask = np.ones(len(xy), bool)
     out = pycolmap.refine_absolute_pose(pose, np.ascontiguousarray(xy + COLMAP_OFFSET, np.float64),
-                                        np.ascontiguousarray(X, np.float64), mask, camera, refinement)
+                                        np.ascontiguousarray(X, np.float64), mask, camera,
+                                        _refinement_options())
     if out is not None:
         pose = out["cam_from_world"]
-    R2 = np.asarray(pose.rotation.matrix(), np.float64)
-    t2 = np.asarray(pose.translation, np.float64)
+    R2, t2 = pose_arrays(pose)
     uv, z = project(K, R2, t2, X)
     error = float(np.median(np.where(z > 0, np.linalg.norm(uv - xy, axis=1), np.inf)))
     return R2, t2, error
@@ -164,9 +169,7 @@ def register(query: InstanceFeatures, index: PointIndex, model: SfMModel, K: np.
     count = int(inlier.sum())
     if count < options.min_inliers or count < options.min_inlier_ratio * len(keypoints):
         return None
-    pose = result["cam_from_world"]
-    R = np.asarray(pose.rotation.matrix(), np.float64)
-    t = np.asarray(pose.translation, np.float64)
+    R, t = pose_arrays(result["cam_from_world"])
     planar = _planarity(X[inlier]) < 0.15
     flipped = False
     if planar:

@@ -1,0 +1,202 @@
+"""``init=sfm`` (the default): the paper's SfM step made robust, in six steps.
+
+1. keypoints of upsampled instance crops mapped back to the full frame (:mod:`.features`);
+2. matches filtered by the colour layout around each keypoint before any geometry
+   (:mod:`.matching`) — the remedy for symmetric confusion;
+3. COLMAP's verification and incremental mapping with the options of :mod:`.colmap`, every
+   model kept; up to ``mapper_runs`` runs with successive seeds, the first whose largest
+   model passes the visibility test kept (:func:`_best_mapping`);
+4. each model's depth flip resolved by the visibility of its points (:mod:`.depth_flip`);
+5. the largest model grown by registering every other instance by 2D-3D matching and PnP,
+   the other models merged through the instances they share with it, bundle adjustment
+   after each round (:mod:`.pnp`, :mod:`.merge`); the flip is checked again on the result;
+6. instances still unregistered get a best guess (:mod:`.unregistered`) and are flagged
+   (:mod:`.finish`); the refinement's robust instance removal handles outliers.
+
+The report (``Initialisation.report``) has per stage the instances registered, the models
+found, the flip decisions, timings and, when the scene has ground-truth poses, the rotation
+errors of the initial poses after Sim(3) alignment (:mod:`.report`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any, Mapping
+
+import numpy as np
+
+from moomins.init.base import Initialisation
+from moomins.init.sfm.colmap import MapperSession, MapperSettings
+from moomins.init.sfm.config import check_scene, options, section
+from moomins.init.sfm.depth_flip import observed_front_fraction, resolve_model_flip, thickness
+from moomins.init.sfm.features import InstanceFeatures, SiftOptions, extract_features
+from moomins.init.sfm.finish import finish_initialisation
+from moomins.init.sfm.matching import MatchOptions, match_all
+from moomins.init.sfm.merge import merge_into
+from moomins.init.sfm.pnp import PnPOptions, filter_model, grow
+from moomins.init.sfm.reconstruction import SfMModel, bundle_adjust
+from moomins.init.sfm.report import record_time
+from moomins.registry import INITIALISERS
+from moomins.scene import MultiInstanceScene
+
+log = logging.getLogger(__name__)
+
+Matches = dict[tuple[int, int], np.ndarray]
+
+
+def _features_and_matches(scene: MultiInstanceScene, sift: SiftOptions, match_options: MatchOptions,
+                          report: dict[str, Any]) -> tuple[list[InstanceFeatures], Matches]:
+    """Steps 1-2: every instance's keypoints and the appearance-gated matches of every pair."""
+    started = time.time()
+    features = extract_features(scene.image, scene.visible_masks, sift)
+    record_time(report, "features", started)
+    report["keypoints_per_instance"] = float(np.mean([len(f) for f in features]))
+
+    started = time.time()
+    matches = match_all(features, match_options)
+    record_time(report, "matching", started)
+    report["matched_pairs"] = len(matches)
+    return features, matches
+
+
+def _best_mapping(session: MapperSession, settings: MapperSettings, seed: int, J: int, runs: int,
+                  stop_quality: float) -> tuple[list[SfMModel], list[dict[str, Any]]]:
+    """The models of the best of up to ``runs`` mapping runs (seeds seed, seed + 1, ...).
+
+    Under weak perspective a run may end mirrored or, worse, distorted with some instances
+    flipped against the others, while registering everything (measured on one 40-die scene:
+    3 of 6 seeds). The visibility of the largest model tells them apart without ground truth:
+    its front fraction (:func:`moomins.init.sfm.depth_flip.observed_front_fraction`) is ~1 for a
+    correct model, ~0 for a mirrored one (fixed by the flip step) and in between for a
+    distorted one. Quality = max(front, 1 - front), weighted down for models smaller than half
+    the instances; the runs stop at the first of quality >= ``stop_quality`` and that size. (For
+    a flat cloud the quality is noise and the flip step decides by reprojection instead.)"""
+    best, best_score, log = [], -1.0, []
+    for k in range(max(runs, 1)):
+        models = session.map(settings, seed + k)
+        if not models:
+            log.append({"seed": seed + k, "instances": 0})
+            continue
+        front = observed_front_fraction(models[0])
+        quality = max(front, 1.0 - front)
+        size = len(models[0].R)
+        score = quality * min(1.0, size / (0.5 * J))
+        log.append({"seed": seed + k, "instances": size, "models": len(models), "front": round(front, 3),
+                    "thickness": round(thickness(models[0]), 3)})
+        if score > best_score:
+            best, best_score = models, score
+        if quality >= stop_quality and size >= 0.5 * J:
+            break
+    return best, log
+
+
+def _map(scene: MultiInstanceScene, features: list[InstanceFeatures], matches: Matches,
+         settings: MapperSettings, cfg: Mapping[str, Any], seed: int,
+         report: dict[str, Any]) -> tuple[list[SfMModel], Matches]:
+    """Step 3: the models of the best mapping run (largest first) and the verified matches."""
+    started = time.time()
+    with MapperSession(scene.K, scene.width, scene.height, features, matches, seed,
+                       cfg.get("work_dir")) as session:
+        verified = session.verified
+        models, report["mapper_runs"] = _best_mapping(session, settings, seed, scene.J,
+                                                      int(cfg.get("mapper_runs", 6)),
+                                                      float(cfg.get("stop_quality", 0.95)))
+    record_time(report, "mapping", started)
+    report["verified_pairs"] = len(verified)
+    report["models"] = [{"source": m.source, "instances": len(m.R), "points": m.num_points} for m in models]
+    report["stages"]["colmap"] = len(models[0].R) if models else 0
+    return models, verified
+
+
+def _resolve_flips(models: list[SfMModel], K: np.ndarray, W: int, H: int, features: list[InstanceFeatures],
+                   margin: float, report: dict[str, Any]) -> list[SfMModel]:
+    """Step 4: every model or its mirror, whichever the evidence favours."""
+    started = time.time()
+    resolved, decisions = [], []
+    for m in models:
+        m2, decision = resolve_model_flip(m, K, W, H, features, margin=margin)
+        resolved.append(m2)
+        decisions.append({"source": m.source, **decision.as_dict()})
+    report["flips"] = {"models": decisions, "models_mirrored": int(sum(d["mirrored"] for d in decisions))}
+    record_time(report, "flip", started)
+    return resolved
+
+
+def _merge_others(reference: SfMModel, others: list[SfMModel], K: np.ndarray, W: int, H: int,
+                  features: list[InstanceFeatures], filter_error: float) -> tuple[SfMModel, list[dict]]:
+    """The other models merged into ``reference`` through the instances they share, each
+    merge bundle-adjusted; and what each merge did."""
+    merges = []
+    for other in others:
+        if set(other.R) <= set(reference.R):
+            continue
+        merged = merge_into(reference, other)
+        if merged is None:
+            continue
+        reference, info = merged
+        merges.append({k: v for k, v in info.items() if k != "added"} | {"added": len(info["added"])})
+        reference = filter_model(bundle_adjust(reference, K, W, H, features), K, features, filter_error)
+    return reference, merges
+
+
+def _register_and_merge(resolved: list[SfMModel], features: list[InstanceFeatures], K: np.ndarray,
+                        W: int, H: int, pnp_options: PnPOptions, merge: bool, seed: int,
+                        report: dict[str, Any]) -> SfMModel:
+    """Step 5 up to the final check: the largest model grown by PnP, the others merged into it
+    (and the result grown again)."""
+    started = time.time()
+    reference, pnp_log = grow(resolved[0], features, K, W, H, pnp_options, seed=seed)
+    report["stages"]["pnp"] = len(reference.R)
+    merges = []
+    if merge:
+        reference, merges = _merge_others(reference, resolved[1:], K, W, H, features,
+                                          pnp_options.filter_error)
+        if merges:
+            reference, more = grow(reference, features, K, W, H, pnp_options, seed=seed)
+            pnp_log.update(more)
+    report["merges"] = merges
+    report["stages"]["merged"] = len(reference.R)
+    report["pnp"] = {"registered": len(pnp_log),
+                     "instance_flips": int(sum(v["flipped"] for v in pnp_log.values()))}
+    record_time(report, "register", started)
+    return reference
+
+
+def _final_flip(reference: SfMModel, features: list[InstanceFeatures], K: np.ndarray, W: int, H: int,
+                margin: float, filter_error: float, report: dict[str, Any]) -> SfMModel:
+    """The grown model's flip again (registration and merging may have changed its support),
+    then a last bundle adjustment."""
+    started = time.time()
+    final, decision = resolve_model_flip(reference, K, W, H, features, margin=margin)
+    report["flips"]["final"] = decision.as_dict()
+    final = filter_model(bundle_adjust(final, K, W, H, features), K, features, filter_error)
+    report["front_fraction"] = observed_front_fraction(final)
+    record_time(report, "final_ba", started)
+    report["stages"]["final"] = len(final.R)
+    return final
+
+
+@INITIALISERS.register("sfm")
+def sfm_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any], seed: int = 0) -> Initialisation:
+    """The robust zero-shot initialisation (module docstring)."""
+    check_scene(scene, "sfm")
+    cfg = cfg if cfg is not None else {}
+    sift = options(SiftOptions, section(cfg, "features"), "features")
+    match_options = options(MatchOptions, section(cfg, "matching"), "matching")
+    settings = options(MapperSettings, section(cfg, "mapper"), "mapper")
+    pnp_options = options(PnPOptions, section(cfg, "pnp"), "pnp")
+    margin = float(section(cfg, "flip").get("margin", 0.1))
+    report: dict[str, Any] = {"stages": {}}
+    H, W, K = scene.height, scene.width, scene.K
+
+    features, matches = _features_and_matches(scene, sift, match_options, report)
+    models, verified = _map(scene, features, matches, settings, cfg, seed, report)
+    if not models:
+        log.warning("init=sfm: COLMAP found no model; every pose is a guess")
+        return finish_initialisation(scene, None, features, verified, cfg, report, "sfm")
+    resolved = _resolve_flips(models, K, W, H, features, margin, report)
+    reference = _register_and_merge(resolved, features, K, W, H, pnp_options, bool(cfg.get("merge", True)),
+                                    seed, report)
+    final = _final_flip(reference, features, K, W, H, margin, pnp_options.filter_error, report)
+    return finish_initialisation(scene, final, features, verified, cfg, report, "sfm")

@@ -275,14 +275,15 @@ def _complete(core: np.ndarray, weak: np.ndarray, taken: np.ndarray) -> np.ndarr
     return ndimage.binary_fill_holes(core | (weak & _hull(core) & ~taken))
 
 
-def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None) -> ClassicalResult:
-    """Instance masks of the objects on a plain support in ``image`` (H, W, C) float32 [0, 1].
+# A piece of an instance mask: the box of the image it lies in and its mask inside that box.
+Piece = tuple[tuple[slice, slice], np.ndarray]
 
-    Raises :class:`~moomins.errors.SceneError` when nothing or only fragments stand out.
-    """
-    options = options or ClassicalOptions()
+
+def _foreground(image: np.ndarray, options: ClassicalOptions, scale: float,
+                ) -> tuple[np.ndarray, BackgroundModel, np.ndarray, np.ndarray, np.ndarray]:
+    """Steps 1-3: (Lab image, background model, its mean colour, the pixels that differ from
+    the support ("weak", shadows included), the cleaned cores that start instances)."""
     H, W = image.shape[:2]
-    scale = W / 640.0
     lab = to_lab(image)
     strip = max(2, int(round(options.border * min(H, W))))
     seed = np.zeros((H, W), bool)
@@ -295,17 +296,15 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
     if image.shape[2] == 3 and options.shadow_angle > 0:
         strong = weak & ~_shadow_like(image, background, options.shadow_angle, options.shadow_darkest)
     cores = _clean(strong, options.open_px * scale, options.close_px * scale)
+    return lab, model, background, weak, cores
 
-    count, labels, areas, centroids = _components(cores)
-    if count <= 1:
-        raise SceneError("segmenter=classical found no object: nothing differs from the support "
-                         f"by more than segmenter.threshold={options.threshold}; lower it or use "
-                         "segmenter=files or segmenter=sam3")
-    report: dict[str, Any] = {"name": "classical", "components": int(count - 1), "split": 0,
-                              "fragments": [], "oversized": [],
-                              "background_sigma": [float(v) for v in model.sigma]}
-    pad = int(np.ceil(2 * scale)) + 2
-    pieces: list[tuple[tuple[slice, slice], np.ndarray]] = []
+
+def _pieces_from_cores(labels: np.ndarray, count: int, areas: np.ndarray, centroids: np.ndarray,
+                       weak: np.ndarray, pad: int, options: ClassicalOptions,
+                       report: dict[str, Any]) -> list[Piece]:
+    """Every core component large enough, completed by the weak pixels inside its hull; the
+    too small ones reported as fragments."""
+    pieces: list[Piece] = []
     for k in range(1, count):
         if areas[k] < options.min_pixels:
             report["fragments"].append({"area": int(areas[k]), "stage": "core",
@@ -315,28 +314,36 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
         core = labels[box] == k
         taken = (labels[box] > 0) & ~core
         pieces.append((box, _complete(core, weak[box], taken)))
+    return pieces
 
-    typical = float(np.median([m.sum() for _, m in pieces])) if pieces else 1.0
-    if options.split and pieces:
-        radius = np.sqrt(typical / np.pi)
-        result = []
-        for box, piece in pieces:
-            area = piece.sum()
-            if area > options.split_area * typical or (
-                    area > 0.5 * typical and _solidity(piece) < options.split_solidity):
-                parts = _split(piece, radius)
-                report["split"] += len(parts) - 1
-                if len(parts) > 1:
-                    # Re-complete each part from its own core: the pair's hull spans the shadow
-                    # between the two instances, each part's hull does not.
-                    parts = [_complete(part & cores[box], weak[box] & part, np.zeros_like(part))
-                             if (part & cores[box]).sum() >= 3 else part for part in parts]
-                result.extend((box, part) for part in parts)
-            else:
-                result.append((box, piece))
-        pieces = result
-        typical = float(np.median([m.sum() for _, m in pieces]))
 
+def _split_touching(pieces: list[Piece], cores: np.ndarray, weak: np.ndarray, typical: float,
+                    options: ClassicalOptions, report: dict[str, Any]) -> list[Piece]:
+    """Step 5's watershed: pieces much larger than ``typical`` or far from convex split."""
+    radius = np.sqrt(typical / np.pi)
+    result = []
+    for box, piece in pieces:
+        area = piece.sum()
+        if area > options.split_area * typical or (
+                area > 0.5 * typical and _solidity(piece) < options.split_solidity):
+            parts = _split(piece, radius)
+            report["split"] += len(parts) - 1
+            if len(parts) > 1:
+                # Re-complete each part from its own core: the pair's hull spans the shadow
+                # between the two instances, each part's hull does not.
+                parts = [_complete(part & cores[box], weak[box] & part, np.zeros_like(part))
+                         if (part & cores[box]).sum() >= 3 else part for part in parts]
+            result.extend((box, part) for part in parts)
+        else:
+            result.append((box, piece))
+    return result
+
+
+def _instances(pieces: list[Piece], lab: np.ndarray, background: np.ndarray, typical: float,
+               options: ClassicalOptions, report: dict[str, Any]) -> list[tuple[float, float, np.ndarray]]:
+    """The full-frame masks of the pieces that are instances, as (centre y, centre x, mask);
+    fragments and oversized pieces reported."""
+    H, W = lab.shape[:2]
     kept = []
     occupied = np.zeros((H, W), bool)
     for box, piece in pieces:
@@ -357,6 +364,34 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
         if area > options.max_area * typical:
             report["oversized"].append({"area": area, "centre": centre})
         kept.append((centre[1], centre[0], full))
+    return kept
+
+
+def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None) -> ClassicalResult:
+    """Instance masks of the objects on a plain support in ``image`` (H, W, C) float32 [0, 1].
+
+    Raises :class:`~moomins.errors.SceneError` when nothing or only fragments stand out.
+    """
+    options = options or ClassicalOptions()
+    scale = image.shape[1] / 640.0
+    lab, model, background, weak, cores = _foreground(image, options, scale)
+
+    count, labels, areas, centroids = _components(cores)
+    if count <= 1:
+        raise SceneError("segmenter=classical found no object: nothing differs from the support "
+                         f"by more than segmenter.threshold={options.threshold}; lower it or use "
+                         "segmenter=files or segmenter=sam3")
+    report: dict[str, Any] = {"name": "classical", "components": int(count - 1), "split": 0,
+                              "fragments": [], "oversized": [],
+                              "background_sigma": [float(v) for v in model.sigma]}
+    pieces = _pieces_from_cores(labels, count, areas, centroids, weak, int(np.ceil(2 * scale)) + 2,
+                                options, report)
+    typical = float(np.median([m.sum() for _, m in pieces])) if pieces else 1.0
+    if options.split and pieces:
+        pieces = _split_touching(pieces, cores, weak, typical, options, report)
+        typical = float(np.median([m.sum() for _, m in pieces]))
+
+    kept = _instances(pieces, lab, background, typical, options, report)
     if not kept:
         raise SceneError("segmenter=classical found only fragments; lower segmenter.min_area or use "
                          "segmenter=files or segmenter=sam3")

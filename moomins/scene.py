@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any, Callable, NoReturn, Sequence
 
 import numpy as np
 
@@ -210,13 +210,34 @@ class MultiInstanceScene:
 
 
 # ---------------------------------------------------------------------- validation
+# Raises SceneError with the scene's source in front of the message.
+_Fail = Callable[[str], NoReturn]
+
+
 def _validate(scene: MultiInstanceScene) -> None:
+    """The checks below, in this order; the first violation raises (module docstring)."""
     where = scene.source
 
-    def fail(message: str) -> None:
+    def fail(message: str) -> NoReturn:
         raise SceneError(f"{where}: {message}")
 
-    image = scene.image
+    height, width = _validate_image(scene.image, fail)
+    _validate_K(scene.K, width, height, fail)
+    J = _validate_mask_shapes(scene, height, width, fail)
+    files = scene.mask_files
+
+    def mask_name(j: int) -> str:
+        return files[j] if files is not None else f"instance {int(scene.instance_ids[j])}"
+
+    _validate_ids(scene.instance_ids, J, fail)
+    _validate_mask_contents(scene.visible_masks, scene.amodal_masks, mask_name, fail)
+    _validate_visib_fract(scene, J, fail)
+    _validate_gt_poses(scene, J, mask_name, fail)
+    _validate_object(scene, fail)
+
+
+def _validate_image(image: Any, fail: _Fail) -> tuple[int, int]:
+    """(height, width) of a valid image."""
     if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] not in (1, 3):
         fail(f"the image must be an (H, W, C) array with C = 1 or 3, got "
              f"{_shape(image)}; convert it to grey or RGB")
@@ -228,9 +249,11 @@ def _validate(scene: MultiInstanceScene) -> None:
         fail("the image is empty")
     if not np.isfinite(image).all() or image.min() < 0.0 or image.max() > 1.0:
         fail("image values must be finite and in [0, 1]")
+    return height, width
 
-    _validate_K(scene.K, width, height, fail)
 
+def _validate_mask_shapes(scene: MultiInstanceScene, height: int, width: int, fail: _Fail) -> int:
+    """J, after the masks' shapes, their count against has_masks and the mask file names."""
     visible, amodal = scene.visible_masks, scene.amodal_masks
     for label, masks in (("visible", visible), ("amodal", amodal)):
         if not isinstance(masks, np.ndarray) or masks.ndim != 3:
@@ -254,16 +277,20 @@ def _validate(scene: MultiInstanceScene) -> None:
     files = scene.mask_files
     if files is not None and len(files) != J:
         fail(f"{len(files)} mask file names for {J} instances")
+    return J
 
-    def mask_name(j: int) -> str:
-        return files[j] if files is not None else f"instance {int(scene.instance_ids[j])}"
 
-    ids = scene.instance_ids
+def _validate_ids(ids: Any, J: int, fail: _Fail) -> None:
     if not isinstance(ids, np.ndarray) or ids.shape != (J,) or not np.issubdtype(ids.dtype, np.integer):
         fail(f"instance_ids must be a ({J},) integer array, got {_shape(ids)}")
     if len(np.unique(ids)) != J:
         fail("instance_ids must be unique")
 
+
+def _validate_mask_contents(visible: np.ndarray, amodal: np.ndarray, mask_name: Callable[[int], str],
+                            fail: _Fail) -> None:
+    """No empty visible mask, visible inside amodal, visible masks disjoint."""
+    J, height, width = visible.shape
     areas = visible.reshape(J, height * width).sum(axis=1)
     for j in np.flatnonzero(areas == 0):
         fail(f"mask {mask_name(j)} is empty: remove it (or raise data.visib_fract_min to leave "
@@ -275,27 +302,38 @@ def _validate(scene: MultiInstanceScene) -> None:
     if J > 1:
         _check_disjoint(visible, mask_name, fail)
 
+
+def _validate_visib_fract(scene: MultiInstanceScene, J: int, fail: _Fail) -> None:
+    """visib_fract, when given, stored as float64 (J,) in [0, 1]."""
     if scene.visib_fract is not None:
         v = scene.visib_fract = np.asarray(scene.visib_fract, dtype=np.float64)
         if v.shape != (J,) or not np.isfinite(v).all() or v.min(initial=0) < 0 or v.max(initial=0) > 1:
             fail(f"visib_fract must be ({J},) values in [0, 1]")
 
+
+def _validate_gt_poses(scene: MultiInstanceScene, J: int, mask_name: Callable[[int], str],
+                       fail: _Fail) -> None:
+    """Both or neither of gt_R, gt_t; stored as float64, finite, the rotations orthonormal."""
     if (scene.gt_R is None) != (scene.gt_t is None):
         fail("ground truth needs both rotations and translations")
-    if scene.gt_R is not None:
-        R = scene.gt_R = np.asarray(scene.gt_R, dtype=np.float64)
-        t = scene.gt_t = np.asarray(scene.gt_t, dtype=np.float64)
-        if R.shape != (J, 3, 3) or t.shape != (J, 3):
-            fail(f"GT poses must be ({J}, 3, 3) and ({J}, 3), got {R.shape} and {t.shape}")
-        if not (np.isfinite(R).all() and np.isfinite(t).all()):
-            fail("GT poses contain non-finite values")
-        if J:
-            error = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
-            bad = np.flatnonzero((error > _ROTATION_TOL) | (np.linalg.det(R) < 0))
-            if len(bad):
-                fail(f"GT rotation of {mask_name(bad[0])} is not a rotation matrix "
-                     "(cam_R_m2c must be orthonormal with determinant +1, row-major)")
+    if scene.gt_R is None:
+        return
+    R = scene.gt_R = np.asarray(scene.gt_R, dtype=np.float64)
+    t = scene.gt_t = np.asarray(scene.gt_t, dtype=np.float64)
+    if R.shape != (J, 3, 3) or t.shape != (J, 3):
+        fail(f"GT poses must be ({J}, 3, 3) and ({J}, 3), got {R.shape} and {t.shape}")
+    if not (np.isfinite(R).all() and np.isfinite(t).all()):
+        fail("GT poses contain non-finite values")
+    if J:
+        error = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+        bad = np.flatnonzero((error > _ROTATION_TOL) | (np.linalg.det(R) < 0))
+        if len(bad):
+            fail(f"GT rotation of {mask_name(bad[0])} is not a rotation matrix "
+                 "(cam_R_m2c must be orthonormal with determinant +1, row-major)")
 
+
+def _validate_object(scene: MultiInstanceScene, fail: _Fail) -> None:
+    """The object's model, diameter, symmetries and the scene's units."""
     if scene.mesh is not None and not hasattr(scene.mesh, "vertices"):
         fail("mesh must be a trimesh.Trimesh")
     if scene.diameter is not None and not (np.isfinite(scene.diameter) and scene.diameter > 0):
@@ -307,7 +345,7 @@ def _validate(scene: MultiInstanceScene) -> None:
         fail("units must be a non-empty string")
 
 
-def _validate_K(K: np.ndarray, width: int, height: int, fail: Any) -> None:
+def _validate_K(K: np.ndarray, width: int, height: int, fail: _Fail) -> None:
     if K.shape != (3, 3) or not np.isfinite(K).all():
         fail(f"K must be a finite 3x3 matrix, got shape {K.shape}")
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
@@ -321,7 +359,7 @@ def _validate_K(K: np.ndarray, width: int, height: int, fail: Any) -> None:
              "K probably belongs to another image size (rescale K or the image)")
 
 
-def _check_disjoint(visible: np.ndarray, mask_name: Any, fail: Any) -> None:
+def _check_disjoint(visible: np.ndarray, mask_name: Callable[[int], str], fail: _Fail) -> None:
     counts = visible.sum(axis=0, dtype=np.int32)
     overlap = counts > 1
     if not overlap.any():

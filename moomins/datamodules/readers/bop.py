@@ -129,41 +129,17 @@ def read_bop_scene(
     image = read_image(image_path)
 
     entries = _image_entries(read_json(scene_dir / layout.gt, _SCENE_HINT), scene_dir / layout.gt, image_id)
-    gt_indices = [i for i, e in enumerate(entries) if _obj_id(e, scene_dir / layout.gt) == obj_id]
-    if not gt_indices:
-        present = sorted({_obj_id(e, scene_dir / layout.gt) for e in entries})
-        raise SceneError(f"{scene_dir / layout.gt} lists no instance of obj_id {obj_id} in image "
-                         f"{image_id} (objects present: {', '.join(map(str, present)) or 'none'}): "
-                         "set data.obj_id to one of them")
-
+    gt_indices = _instances_of(entries, obj_id, scene_dir / layout.gt, image_id)
     info = _read_gt_info(scene_dir / layout.gt_info, image_id, len(entries))
-    kept = []
-    invisible = low = 0
-    for i in gt_indices:
-        fract = None if info is None else info[i].get("visib_fract")
-        if info is not None and (fract == 0 or info[i].get("px_count_visib", 1) == 0):
-            invisible += 1
-        elif fract is not None and fract < visib_fract_min:
-            low += 1
-        else:
-            kept.append(i)
-    if invisible:
-        notes.append(f"left out {invisible} instance(s) that {layout.gt_info} declares invisible")
-    if low:
-        notes.append(f"left out {low} instance(s) with visib_fract < {visib_fract_min}")
+    kept = _visible_by_info(gt_indices, info, visib_fract_min, layout, notes)
 
     visible, amodal, files, has_amodal = _read_masks(scene_dir, layout, image_id, kept, image)
     visib_fract = _visib_fractions(info, kept, visible, amodal, has_amodal)
-    if visib_fract is None and visib_fract_min > 0:
-        notes.append("data.visib_fract_min ignored: no scene_gt_info and no amodal masks")
-    elif visib_fract is not None:
-        keep = visib_fract >= visib_fract_min
-        if not keep.all():
-            notes.append(f"left out {int((~keep).sum())} instance(s) with computed "
-                         f"visib_fract < {visib_fract_min}")
-            kept = [i for i, k in zip(kept, keep) if k]
-            files = [f for f, k in zip(files, keep) if k]
-            visible, amodal, visib_fract = visible[keep], amodal[keep], visib_fract[keep]
+    keep = _keep_by_computed_fract(visib_fract, visib_fract_min, notes)
+    if keep is not None:
+        kept = [i for i, k in zip(kept, keep) if k]
+        files = [f for f, k in zip(files, keep) if k]
+        visible, amodal, visib_fract = visible[keep], amodal[keep], visib_fract[keep]
     if not kept:
         raise SceneError(f"{scene_dir}: no instance of obj_id {obj_id} in image {image_id} has "
                          f"visib_fract >= {visib_fract_min}: lower data.visib_fract_min")
@@ -243,6 +219,39 @@ def _obj_id(entry: dict, path: Path) -> int:
         raise SceneError(f"{path}: every instance needs an integer obj_id") from None
 
 
+def _instances_of(entries: list[dict], obj_id: int, path: Path, image_id: int) -> list[int]:
+    """Indices into scene_gt's list of the instances of ``obj_id``; an error naming the
+    objects present when there is none."""
+    gt_indices = [i for i, e in enumerate(entries) if _obj_id(e, path) == obj_id]
+    if not gt_indices:
+        present = sorted({_obj_id(e, path) for e in entries})
+        raise SceneError(f"{path} lists no instance of obj_id {obj_id} in image "
+                         f"{image_id} (objects present: {', '.join(map(str, present)) or 'none'}): "
+                         "set data.obj_id to one of them")
+    return gt_indices
+
+
+def _visible_by_info(gt_indices: list[int], info: list[dict] | None, visib_fract_min: float,
+                     layout: BopLayout, notes: list[str]) -> list[int]:
+    """The instances the GT info does not declare invisible or below ``visib_fract_min``
+    (all of them without the info); what was left out goes into ``notes``."""
+    kept = []
+    invisible = low = 0
+    for i in gt_indices:
+        fract = None if info is None else info[i].get("visib_fract")
+        if info is not None and (fract == 0 or info[i].get("px_count_visib", 1) == 0):
+            invisible += 1
+        elif fract is not None and fract < visib_fract_min:
+            low += 1
+        else:
+            kept.append(i)
+    if invisible:
+        notes.append(f"left out {invisible} instance(s) that {layout.gt_info} declares invisible")
+    if low:
+        notes.append(f"left out {low} instance(s) with visib_fract < {visib_fract_min}")
+    return kept
+
+
 def _read_gt_info(path: Path, image_id: int, count: int) -> list[dict] | None:
     if not path.is_file():
         return None
@@ -265,6 +274,22 @@ def _visib_fractions(info: list[dict] | None, kept: list[int], visible: np.ndarr
         computed = visible.reshape(J, -1).sum(1) / np.maximum(amodal.reshape(J, -1).sum(1), 1)
         fract = np.where(np.isnan(fract), computed, fract)
     return None if np.isnan(fract).any() else fract
+
+
+def _keep_by_computed_fract(visib_fract: np.ndarray | None, visib_fract_min: float,
+                            notes: list[str]) -> np.ndarray | None:
+    """(J,) bool: the instances whose visib_fract (the info's or computed from the masks)
+    reaches ``visib_fract_min``; None when all do or it is unknown (both noted)."""
+    if visib_fract is None:
+        if visib_fract_min > 0:
+            notes.append("data.visib_fract_min ignored: no scene_gt_info and no amodal masks")
+        return None
+    keep = visib_fract >= visib_fract_min
+    if keep.all():
+        return None
+    notes.append(f"left out {int((~keep).sum())} instance(s) with computed "
+                 f"visib_fract < {visib_fract_min}")
+    return keep
 
 
 def _reject_empty_masks(scene_dir: Path, visible: np.ndarray, files: list[str],

@@ -218,34 +218,9 @@ def icp_similarity(
         x = s * src @ R.T + t
         dist, q, f = target.closest(x, hint=f)
         keep = np.argsort(dist, kind="stable")[:n_keep]
-        x, q, n = x[keep], q[keep], target.normals[f[keep]]
-        c = x.mean(axis=0)
-        rho = float(np.sqrt(((x - c) ** 2).sum(axis=1).mean())) or 1.0
-        y = (x - c) / rho
-        r = np.einsum("ij,ij->i", n, x - q) / rho
-        A = np.concatenate([np.einsum("ij,ij->i", n, y)[:, None], np.cross(y, n), n], axis=1)
-        if not with_scale:
-            A[:, 0] = 0.0
+        A, r, c, rho = _point_to_plane_rows(x[keep], q[keep], target.normals[f[keep]], with_scale)
         if reverse_points is not None:
-            # Target points pull on their nearest source points: x_k + ρ(σ y_k + ω × y_k + τ) ≈ g_k.
-            moved = s * src @ R.T + t
-            nearest = cKDTree(moved).query(reverse_points)[1]
-            xr = moved[nearest]
-            yr = (xr - c) / rho
-            if source_normals is not None:
-                nr = source_normals[nearest] @ R.T
-                rows = np.concatenate([np.einsum("ij,ij->i", nr, yr)[:, None], np.cross(yr, nr), nr], axis=1)
-                rr = np.einsum("ij,ij->i", nr, xr - reverse_points) / rho
-            else:
-                eye = np.eye(3)
-                rows = np.concatenate([
-                    yr[:, :, None],  # d/dσ
-                    np.stack([np.cross(eye[k], yr) for k in range(3)], axis=2),  # d/dω_k: e_k × y
-                    np.broadcast_to(eye, (len(yr), 3, 3)),  # d/dτ
-                ], axis=2).reshape(-1, 7)
-                rr = ((xr - reverse_points) / rho).reshape(-1)
-            if not with_scale:
-                rows[:, 0] = 0.0
+            rows, rr = _reverse_rows(s * src @ R.T + t, reverse_points, source_normals, R, c, rho, with_scale)
             A = np.concatenate([A, rows])
             r = np.concatenate([r, rr])
         delta = np.linalg.lstsq(A, -r, rcond=1e-10)[0]
@@ -259,6 +234,49 @@ def icp_similarity(
     dist, _, _ = target.closest(s * src @ R.T + t, hint=f)
     rms = float(np.sqrt(np.mean(np.sort(dist)[:n_keep] ** 2)))
     return ICPResult(s, R, t, it, rms, converged)
+
+
+def _point_to_plane_rows(x: np.ndarray, q: np.ndarray, n: np.ndarray, with_scale: bool,
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """The linearised point-to-plane residuals of the kept correspondences: x (K,3) source
+    points, q (K,3) their closest surface points, n (K,3) the surface normals there.
+
+    Returns A (K,7) in (σ, ω, τ), r (K,), and the centroid c (3,) and RMS radius ρ of x that
+    make the unknowns dimensionless (see :func:`icp_similarity`)."""
+    c = x.mean(axis=0)
+    rho = float(np.sqrt(((x - c) ** 2).sum(axis=1).mean())) or 1.0
+    y = (x - c) / rho
+    r = np.einsum("ij,ij->i", n, x - q) / rho
+    A = np.concatenate([np.einsum("ij,ij->i", n, y)[:, None], np.cross(y, n), n], axis=1)
+    if not with_scale:
+        A[:, 0] = 0.0
+    return A, r, c, rho
+
+
+def _reverse_rows(moved: np.ndarray, reverse_points: np.ndarray, source_normals: np.ndarray | None,
+                  R: np.ndarray, c: np.ndarray, rho: float, with_scale: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The reverse term's rows and residuals: each target point pulls on its nearest moved
+    source point (``moved`` (N,3)), point-to-plane with the source normals (rotated by R),
+    else point-to-point (three rows a point), about the same c and ρ."""
+    # Target points pull on their nearest source points: x_k + ρ(σ y_k + ω × y_k + τ) ≈ g_k.
+    nearest = cKDTree(moved).query(reverse_points)[1]
+    xr = moved[nearest]
+    yr = (xr - c) / rho
+    if source_normals is not None:
+        nr = source_normals[nearest] @ R.T
+        rows = np.concatenate([np.einsum("ij,ij->i", nr, yr)[:, None], np.cross(yr, nr), nr], axis=1)
+        rr = np.einsum("ij,ij->i", nr, xr - reverse_points) / rho
+    else:
+        eye = np.eye(3)
+        rows = np.concatenate([
+            yr[:, :, None],  # d/dσ
+            np.stack([np.cross(eye[k], yr) for k in range(3)], axis=2),  # d/dω_k: e_k × y
+            np.broadcast_to(eye, (len(yr), 3, 3)),  # d/dτ
+        ], axis=2).reshape(-1, 7)
+        rr = ((xr - reverse_points) / rho).reshape(-1)
+    if not with_scale:
+        rows[:, 0] = 0.0
+    return rows, rr
 
 
 def _rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:

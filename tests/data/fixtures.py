@@ -134,29 +134,11 @@ def write_bop_scene(
     """
     mesh = mesh if mesh is not None else make_box_mesh()
     R, t = poses if poses is not None else default_poses()
-    if distractors:
-        R_d, t_d = default_poses(distractors, seed=7)
-        t_d = t_d + np.array([65.0, 12.0, -60.0])  # in front, below the row
-        R_all, t_all = np.concatenate([R, R_d]), np.concatenate([t, t_d])
-    else:
-        R_all, t_all = R, t
+    R_all, t_all = _with_distractors(R, t, distractors)
     obj_ids = [obj_id] * len(R) + [obj_id + 1] * distractors
     K = default_K(width, height)
-
-    depths = np.stack([render_depth(mesh.vertices, mesh.faces, K, R_all[k], t_all[k], height, width)
-                       for k in range(len(R_all))])
-    amodal = np.isfinite(depths)
-    nearest = np.argmin(depths, axis=0)
-    visible = amodal & (np.arange(len(R_all))[:, None, None] == nearest[None])
-
-    # The image: a grey background and each instance at its own brightness, with a gradient.
-    yy, xx = np.mgrid[0:height, 0:width]
-    grey = 0.15 + 0.1 * xx / width
-    for k in range(len(R_all)):
-        grey = np.where(visible[k], 0.35 + 0.12 * k + 0.1 * yy / height, grey)
-    grey = np.clip(grey, 0, 1)
-    colour = np.stack([grey, 0.8 * grey, np.clip(1.2 * grey, 0, 1)], axis=-1)
-    image = grey[..., None] if channels == 1 else colour
+    visible, amodal = _render_masks(mesh, K, R_all, t_all, height, width)
+    image = _shaded_image(visible, height, width, channels)
 
     suffix = f"_{sensor}" if sensor else ""
     scene_dir = root / "dataset" / "test" / "000001"
@@ -164,40 +146,83 @@ def write_bop_scene(
     image_dir = scene_dir / (("gray" if channels == 1 else "rgb") + suffix)
     image_dir.mkdir(exist_ok=True)
     write_image(image_dir / f"{image_id:06d}{image_ext}", image, bits=bits, alpha=channels == 4)
-
-    cam = {str(image_id): {"cam_K": K.reshape(-1).tolist(), "depth_scale": 1.0}}
-    gt = {str(image_id): [{"cam_R_m2c": R_all[k].reshape(-1).tolist(), "cam_t_m2c": t_all[k].tolist(),
-                           "obj_id": obj_ids[k]} for k in range(len(R_all))]}
-    _write_json(scene_dir / f"scene_camera{suffix}.json", cam)
-    _write_json(scene_dir / f"scene_gt{suffix}.json", gt)
-    if write_info:
-        info = []
-        for k in range(len(R_all)):
-            n_all, n_vis = int(amodal[k].sum()), int(visible[k].sum())
-            info.append({"px_count_all": n_all, "px_count_visib": n_vis,
-                         "visib_fract": n_vis / n_all if n_all else 0.0})
-        _write_json(scene_dir / f"scene_gt_info{suffix}.json", {str(image_id): info})
+    _write_gt_files(scene_dir, suffix, image_id, K, R_all, t_all, obj_ids, visible, amodal, write_info)
     mask_sets = [(f"mask_visib{suffix}", visible)] + ([(f"mask{suffix}", amodal)] if write_amodal else [])
     for folder, masks in mask_sets:
         (scene_dir / folder).mkdir(exist_ok=True)
         for k in range(len(R_all)):
             cv2.imwrite(str(scene_dir / folder / f"{image_id:06d}_{k:06d}.png"), masks[k].astype(np.uint8) * 255)
-
     models_dir = None
     if models_at is not None:
         models_dir = (root / "dataset" / "models") if models_at == "dataset" else scene_dir / "models"
-        models_dir.mkdir(parents=True, exist_ok=True)
-        mesh.export(models_dir / f"obj_{obj_id:06d}.ply")
-        diameter = float(np.linalg.norm(mesh.extents))
-        _write_json(models_dir / "models_info.json", {str(obj_id): {
-            "diameter": diameter,
-            "symmetries_discrete": [np.diag([-1.0, -1.0, 1.0, 1.0]).reshape(-1).tolist()],
-        }})
+        _write_model(models_dir, mesh, obj_id)
 
     J = len(R)
     return BopFixture(scene_dir=scene_dir, models_dir=models_dir, K=K, R=R, t=t,
                       visible=visible[:J], amodal=amodal[:J], gt_indices=list(range(J)), mesh=mesh,
                       image=image.astype(np.float32))
+
+
+def _with_distractors(R: np.ndarray, t: np.ndarray, distractors: int) -> tuple[np.ndarray, np.ndarray]:
+    """The poses of the instances followed by those of ``distractors`` others, in front of
+    and below the row."""
+    if not distractors:
+        return R, t
+    R_d, t_d = default_poses(distractors, seed=7)
+    t_d = t_d + np.array([65.0, 12.0, -60.0])  # in front, below the row
+    return np.concatenate([R, R_d]), np.concatenate([t, t_d])
+
+
+def _render_masks(mesh: trimesh.Trimesh, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                  height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """(visible, amodal) (J, H, W) bool masks of the posed instances (nearest one wins)."""
+    depths = np.stack([render_depth(mesh.vertices, mesh.faces, K, R[k], t[k], height, width)
+                       for k in range(len(R))])
+    amodal = np.isfinite(depths)
+    nearest = np.argmin(depths, axis=0)
+    visible = amodal & (np.arange(len(R))[:, None, None] == nearest[None])
+    return visible, amodal
+
+
+def _shaded_image(visible: np.ndarray, height: int, width: int, channels: int) -> np.ndarray:
+    """A grey background and each instance at its own brightness, with a gradient; (H, W, 1)
+    for channels=1, else (H, W, 3) float64."""
+    yy, xx = np.mgrid[0:height, 0:width]
+    grey = 0.15 + 0.1 * xx / width
+    for k in range(len(visible)):
+        grey = np.where(visible[k], 0.35 + 0.12 * k + 0.1 * yy / height, grey)
+    grey = np.clip(grey, 0, 1)
+    colour = np.stack([grey, 0.8 * grey, np.clip(1.2 * grey, 0, 1)], axis=-1)
+    return grey[..., None] if channels == 1 else colour
+
+
+def _write_gt_files(scene_dir: Path, suffix: str, image_id: int, K: np.ndarray, R: np.ndarray,
+                    t: np.ndarray, obj_ids: list[int], visible: np.ndarray, amodal: np.ndarray,
+                    write_info: bool) -> None:
+    """scene_camera, scene_gt and (``write_info``) scene_gt_info with the layout's suffix."""
+    cam = {str(image_id): {"cam_K": K.reshape(-1).tolist(), "depth_scale": 1.0}}
+    gt = {str(image_id): [{"cam_R_m2c": R[k].reshape(-1).tolist(), "cam_t_m2c": t[k].tolist(),
+                           "obj_id": obj_ids[k]} for k in range(len(R))]}
+    _write_json(scene_dir / f"scene_camera{suffix}.json", cam)
+    _write_json(scene_dir / f"scene_gt{suffix}.json", gt)
+    if write_info:
+        info = []
+        for k in range(len(R)):
+            n_all, n_vis = int(amodal[k].sum()), int(visible[k].sum())
+            info.append({"px_count_all": n_all, "px_count_visib": n_vis,
+                         "visib_fract": n_vis / n_all if n_all else 0.0})
+        _write_json(scene_dir / f"scene_gt_info{suffix}.json", {str(image_id): info})
+
+
+def _write_model(models_dir: Path, mesh: trimesh.Trimesh, obj_id: int) -> None:
+    """The object's PLY and models_info.json (diameter, one discrete symmetry)."""
+    models_dir.mkdir(parents=True, exist_ok=True)
+    mesh.export(models_dir / f"obj_{obj_id:06d}.ply")
+    diameter = float(np.linalg.norm(mesh.extents))
+    _write_json(models_dir / "models_info.json", {str(obj_id): {
+        "diameter": diameter,
+        "symmetries_discrete": [np.diag([-1.0, -1.0, 1.0, 1.0]).reshape(-1).tolist()],
+    }})
 
 
 def write_image(path: Path, image: np.ndarray, bits: int = 8, alpha: bool = False) -> None:

@@ -10,16 +10,9 @@ import pytest
 from moomins.datamodules.readers import downscale_K, downscale_scene, load_scene, read_bop_scene
 from moomins.datamodules.readers.downscale import downscale_masks
 from moomins.errors import ConfigError
+from moomins.eval.silhouette import mesh_silhouette  # independent of the fixture's own renderer
 from moomins.scene import MultiInstanceScene
 from tests.data.fixtures import write_bop_scene
-
-try:  # the evaluation's silhouette, independent of the fixture's own renderer
-    from moomins.eval.silhouette import mesh_silhouette
-except ImportError:  # pragma: no cover - before moomins.eval has it
-    from tests.data.fixtures import render_depth
-
-    def mesh_silhouette(vertices, faces, K, R, t, height, width):
-        return np.isfinite(render_depth(vertices, faces, K, R, t, height, width))
 
 
 def test_K_maps_pixel_centres_consistently() -> None:

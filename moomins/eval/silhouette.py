@@ -119,15 +119,8 @@ def _rasterize(
     return mask
 
 
-def mesh_silhouette(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    K: np.ndarray,
-    R: np.ndarray,
-    t: np.ndarray,
-    height: int,
-    width: int,
-) -> np.ndarray:
+def mesh_silhouette(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+                    height: int, width: int) -> np.ndarray:
     """Point-sampled silhouette of a mesh posed by ``T_c_o = (R, t)``.
 
     vertices (V,3) object frame, any unit; faces (F,3) int; K (3,3) OpenCV; R (3,3); t (3,) in
@@ -137,15 +130,8 @@ def mesh_silhouette(
     return _rasterize(vertices, faces, K, R, t, int(height), int(width), want_depth=False)
 
 
-def mesh_depth(
-    vertices: np.ndarray,
-    faces: np.ndarray,
-    K: np.ndarray,
-    R: np.ndarray,
-    t: np.ndarray,
-    height: int,
-    width: int,
-) -> np.ndarray:
+def mesh_depth(vertices: np.ndarray, faces: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
+               height: int, width: int) -> np.ndarray:
     """Z-buffer of a posed mesh: (height, width) float64 camera-frame z of the nearest surface
     at each pixel centre, in the unit of ``vertices``/``t``; 0 where no triangle covers it.
 

@@ -11,5 +11,6 @@
   the visual hull (:mod:`.priors.visual_hull`), a geometry carved from the masks.
 - :mod:`.base`: :class:`~.base.Initialisation`, what every scene initialiser (registry
   ``INITIALISERS``) returns.
-- :mod:`.colour`: the Lab conversion the classical segmenter and the SfM features share.
+- :mod:`.colour`: the colour conversions (Lab, 8-bit RGB) the segmenters and the SfM
+  initialisers share.
 """

@@ -4,9 +4,9 @@ Every segmenter is ``f(scene, cfg) -> MultiInstanceScene`` registered in ``SEGME
 
 - ``gt``: keep the masks the reader loaded (ground truth for BOP and synthetic scenes);
 - ``files``: masks from ``cfg.path`` (a PNG per instance, a label image or COCO RLE/polygon
-  JSON; see :mod:`moomins.init.segmentation.files`), optional ``cfg.amodal`` in the same format;
-- ``classical``: offline segmentation of objects on a plain support (:mod:`moomins.init.segmentation.classical`);
-- ``sam3``: SAM 3 prompted with ``cfg.prompt`` from the local ``cfg.checkpoint`` (:mod:`moomins.init.segmentation.sam3`).
+  JSON; see :mod:`.files`), optional ``cfg.amodal`` in the same format;
+- ``classical``: offline segmentation of objects on a plain support (:mod:`.classical`);
+- ``sam3``: SAM 3 prompted with ``cfg.prompt`` from the local ``cfg.checkpoint`` (:mod:`.sam3`).
 
 The returned scene has new masks (``scene.with_masks``, which drops GT poses: the instances are
 in another order). Amodal masks equal the visible ones unless given. Overlapping masks are made

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from moomins.errors import BackendUnavailableError, ConfigError
+from moomins.init.colour import to_rgb8
 
 ALTERNATIVES = "segmenter=classical (no weights) or segmenter=files (masks from files)"
 
@@ -58,8 +59,7 @@ def run_sam3(image: np.ndarray, prompt: str, checkpoint: str | None, device: str
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model = build(checkpoint_path=str(path), load_from_HF=False, device=device)
     processor = Processor(model, confidence_threshold=float(confidence))
-    rgb = image if image.shape[2] == 3 else np.repeat(image, 3, axis=2)
-    pil = Image.fromarray((np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8))
+    pil = Image.fromarray(to_rgb8(image))
     with torch.no_grad():
         state = processor.set_image(pil)
         out = processor.set_text_prompt(state=state, prompt=prompt)

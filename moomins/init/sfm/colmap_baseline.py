@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from moomins.init.base import Initialisation
+from moomins.init.colour import to_rgb8
 from moomins.init.sfm.colmap import MapperSettings, import_pycolmap, mapper_options
 from moomins.init.sfm.config import check_scene, section
 from moomins.init.sfm.finish import finish_initialisation
@@ -41,8 +42,7 @@ from moomins.scene import MultiInstanceScene
 def masked_images(image: np.ndarray, masks: np.ndarray, folder: Path) -> list[str]:
     """Write one PNG per instance (black outside its mask); returns the file names."""
     names = []
-    rgb = image if image.shape[2] == 3 else np.repeat(image, 3, axis=2)
-    eight = (np.clip(rgb, 0, 1) * 255 + 0.5).astype(np.uint8)
+    eight = to_rgb8(image)
     for j, mask in enumerate(masks):
         name = instance_name(j) + ".png"
         out = np.where(mask[..., None], eight, 0).astype(np.uint8)

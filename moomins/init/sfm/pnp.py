@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from moomins.init.sfm.features import InstanceFeatures
 from moomins.init.sfm.depth_flip import flip_instance
+from moomins.init.sfm.features import InstanceFeatures
 from moomins.init.sfm.matching import context_vectors
 from moomins.init.sfm.reconstruction import (COLMAP_OFFSET, SfMModel, bundle_adjust, colmap_camera, pose_arrays,
                                              project, reprojection_errors)

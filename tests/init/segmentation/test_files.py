@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from moomins.errors import SceneError
-from moomins.init.segmentation.files import decode_rle, decode_rle_counts, read_mask_source
 from moomins.init.segmentation import segment
+from moomins.init.segmentation.files import decode_rle, decode_rle_counts, read_mask_source
 from moomins.scene import MultiInstanceScene
 
 H, W = 24, 32

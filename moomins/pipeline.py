@@ -127,7 +127,7 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
 
 def _hull_builder(scene: MultiInstanceScene, surfel_cfg: DictConfig, seed: int):  # noqa: ANN202
     """callable(system): replace the canonical surfels by surfels on the visual hull."""
-    from moomins.init.hull import carve_visual_hull, surfels_on_mesh
+    from moomins.init.priors.visual_hull import carve_visual_hull, surfels_on_mesh
     from moomins.models.initialisers import frames_with_normal, point_cloud_surfels
     from moomins.models.optim_ops import replace_all
 

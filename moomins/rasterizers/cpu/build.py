@@ -1,15 +1,15 @@
 """Compile the CPU rasterizer's C++ sources into a shared library on first use, cache it, load it.
 
-The library is plain C++ with OpenMP pragmas and a C ABI, called through ctypes with torch
-tensors' data pointers: no torch headers, so a build takes seconds instead of the tens of seconds
-``torch.utils.cpp_extension`` spends on ``torch/extension.h``, and the cached library does not
-depend on torch's ABI.
+The library is plain C++ with OpenMP pragmas and a C ABI, called through ctypes with structs of
+torch tensors' data pointers (``abi.py``): no torch headers, so a build takes seconds instead of
+the tens of seconds ``torch.utils.cpp_extension`` spends on ``torch/extension.h``, and the cached
+library does not depend on torch's ABI.
 
 Cache: ``$MOOMINS_CACHE_DIR`` (default ``$XDG_CACHE_HOME/moomins`` or ``~/.cache/moomins``)
-``/cpu_rasterizer/<hash>/``, the hash covering the sources, the compiler and its version, and the
-flags. Flags are tried in order (native SIMD, then portable, then portable without OpenMP) so a
-CPU or compiler that rejects one still builds. ``$MOOMINS_CXX`` (else ``$CXX``, else ``g++``/``c++``)
-names the compiler.
+``/cpu_rasterizer/<hash>/``, the hash covering the sources and headers (``raster_abi.h``, the
+structs, included), the compiler and its version, and the flags. Flags are tried in order (native
+SIMD, then portable, then portable without OpenMP) so a CPU or compiler that rejects one still
+builds. ``$MOOMINS_CXX`` (else ``$CXX``, else ``g++``/``c++``) names the compiler.
 """
 
 from __future__ import annotations
@@ -28,10 +28,12 @@ from pathlib import Path
 from typing import Optional
 
 from moomins.errors import BackendUnavailableError
+from moomins.rasterizers.cpu.abi import declare
 
 SOURCE_DIR = Path(__file__).resolve().parent
-SOURCES = ("raster_api.cpp", "raster_project.cpp", "raster_prepare.cpp", "raster_forward.cpp", "raster_backward.cpp")
-HEADERS = ("raster_common.h", "raster_plan.h")
+SOURCES = ("raster_api.cpp", "raster_project.cpp", "raster_prepare.cpp", "raster_forward.cpp",
+           "raster_backward.cpp")
+HEADERS = ("raster_abi.h", "raster_common.h", "raster_plan.h")
 LIBRARY_NAME = "libmoomins_cpu_raster.so"
 
 # No -ffast-math: the kernels rely on IEEE comparisons (finite-math would drop them); the flags
@@ -224,8 +226,6 @@ def _compile(compiler: str, flags: tuple[str, ...], target: Path) -> tuple[float
 
 def _open(path: Path, compiler: str, flags: tuple[str, ...], seconds: float) -> BuiltLibrary:
     lib = ctypes.CDLL(str(path))
-    from moomins.rasterizers.cpu.abi import declare
-
     declare(lib)
     built = BuiltLibrary(lib=lib, path=path, compiler=compiler, flags=flags, seconds=seconds)
     _announce(built)

@@ -1,8 +1,10 @@
-// The C ABI of the library (called through ctypes from function.py; signatures in abi.py).
+// The C ABI of the library (called through ctypes from function.py; structs in raster_abi.h,
+// mirrored in abi.py).
 //
 // A call sequence: mr_plan_create (projection, order, binning) -> mr_plan_get (visible, means2d
 // values, ...) -> mr_plan_forward -> mr_plan_backward (any number of times) -> mr_plan_free.
-// No C++ exception crosses the ABI: failures return null / non-zero.
+// No C++ exception crosses the ABI: failures return a non-zero MrStatus.
+#include "raster_abi.h"
 #include "raster_plan.h"
 
 #include <mutex>
@@ -55,35 +57,38 @@ using namespace mr;
 
 extern "C" {
 
-void* mr_plan_create(int64_t M, int D, int width, int height, double near_plane, double far_plane,
-                     const double* K, const float* means, const float* quats, const float* scales,
-                     const float* opacities, const float* features, const float* background,
-                     int nthreads) {
+// On MR_OK, *handle is the new plan (free it with mr_plan_free); otherwise it is left null.
+int mr_plan_create(const MrPlanInputs* in, void** handle) {
+  *handle = nullptr;
+  if (in->struct_size != (int64_t)sizeof(MrPlanInputs)) return MR_STRUCT_SIZE;
+  const int64_t M = in->M;
+  const int D = (int)in->D;
   Plan* plan = nullptr;
   try {
     plan = acquire_plan();
-    plan->f = make_frame(width, height, D, near_plane, far_plane);
+    plan->f = make_frame((int)in->width, (int)in->height, D, in->near_plane, in->far_plane);
     plan->M = M;
     plan->n = 0;
     plan->n_pairs = 0;
-    plan->nthreads = nthreads > 0 ? nthreads : 1;
-    for (int c = 0; c < 9; ++c) plan->K[c] = K[c];
-    plan->means.assign(means, means + 3 * M);
-    plan->quats.assign(quats, quats + 4 * M);
-    plan->scales.assign(scales, scales + 2 * M);
-    plan->background.assign(background, background + D);
+    plan->nthreads = in->nthreads > 0 ? (int)in->nthreads : 1;
+    for (int c = 0; c < 9; ++c) plan->K[c] = in->K[c];
+    plan->means.assign(in->means, in->means + 3 * M);
+    plan->quats.assign(in->quats, in->quats + 4 * M);
+    plan->scales.assign(in->scales, in->scales + 2 * M);
+    plan->background.assign(in->background, in->background + D);
     StageTimer timer;
     timer.lap("copy inputs");
-    project_all(*plan, opacities);
+    project_all(*plan, in->opacities);
     timer.lap("project");
     sort_visible(*plan);
     timer.lap("sort");
-    pack_and_bin(*plan, opacities, features);
+    pack_and_bin(*plan, in->opacities, in->features);
     timer.lap("pack + bin");
-    return plan;
+    *handle = plan;
+    return MR_OK;
   } catch (...) {
     delete plan;
-    return nullptr;
+    return MR_NO_MEMORY;
   }
 }
 
@@ -103,52 +108,55 @@ int64_t mr_plan_count(void* handle, int what) {
   }
 }
 
-// Copies one array of the plan into out: 0 visible (M uint8), 1 means2d values (M x 2 float),
-// 2 centres (M x 2), 3 ray transforms (M x 9), 4 normals (M x 3), 5 rho_cut (M),
-// 6 footprint boxes (M x 4 int32), 7 compositing order (n int64). Returns 0, or 1 for a bad id.
-int mr_plan_get(void* handle, int what, void* out) {
+// Copies one array of the plan into out, which holds out_bytes: 0 visible (M uint8), 1 means2d
+// values (M x 2 float), 2 centres (M x 2), 3 ray transforms (M x 9), 4 normals (M x 3), 5 rho_cut
+// (M), 6 footprint boxes (M x 4 int32), 7 compositing order (n int64). Returns MR_OK, or
+// MR_BAD_ARGUMENT for an unknown id or an out_bytes that is not the array's size.
+int mr_plan_get(void* handle, int what, void* out, int64_t out_bytes) {
   const Plan& plan = *static_cast<Plan*>(handle);
-  auto copy = [out](const auto& v) { std::memcpy(out, v.data(), v.size() * sizeof(v[0])); };
+  auto copy = [out, out_bytes](const auto& v) {
+    const int64_t bytes = (int64_t)(v.size() * sizeof(v[0]));
+    if (bytes != out_bytes) return (int)MR_BAD_ARGUMENT;
+    std::memcpy(out, v.data(), bytes);
+    return (int)MR_OK;
+  };
   switch (what) {
-    case 0: copy(plan.visible); return 0;
-    case 1: copy(plan.ndc); return 0;
-    case 2: copy(plan.centers); return 0;
-    case 3: copy(plan.rt); return 0;
-    case 4: copy(plan.normals); return 0;
-    case 5: copy(plan.rho_cut); return 0;
-    case 6: copy(plan.bboxes); return 0;
-    case 7: copy(plan.sel); return 0;
-    default: return 1;
+    case 0: return copy(plan.visible);
+    case 1: return copy(plan.ndc);
+    case 2: return copy(plan.centers);
+    case 3: return copy(plan.rt);
+    case 4: return copy(plan.normals);
+    case 5: return copy(plan.rho_cut);
+    case 6: return copy(plan.bboxes);
+    case 7: return copy(plan.sel);
+    default: return MR_BAD_ARGUMENT;
   }
 }
 
-// Returns 0, or 1 when memory ran out.
-int mr_plan_forward(void* handle, float* out_features, float* out_alpha, float* out_normal,
-                    float* out_depth, float* out_median, float* out_distortion) {
+int mr_plan_forward(void* handle, const MrForwardOutputs* out) {
+  if (out->struct_size != (int64_t)sizeof(MrForwardOutputs)) return MR_STRUCT_SIZE;
   try {
     StageTimer timer;
-    composite_forward(*static_cast<Plan*>(handle), out_features, out_alpha, out_normal, out_depth,
-                      out_median, out_distortion);
+    composite_forward(*static_cast<Plan*>(handle), out->features, out->alpha, out->normal,
+                      out->depth, out->median, out->distortion);
     timer.lap("forward");
-    return 0;
+    return MR_OK;
   } catch (...) {
-    return 1;
+    return MR_NO_MEMORY;
   }
 }
 
-// Output gradients in (images as the forward pass wrote them), input gradients out (every row
-// written, zeros for surfels that are not visible).
-int mr_plan_backward(void* handle, const float* g_features, const float* g_alpha,
-                     const float* g_normal, const float* g_depth, const float* g_median,
-                     const float* g_distortion, float* means, float* quats, float* scales,
-                     float* opacities, float* features, float* background, float* means2d) {
+int mr_plan_backward(void* handle, const MrBackwardGrads* g) {
+  if (g->struct_size != (int64_t)sizeof(MrBackwardGrads)) return MR_STRUCT_SIZE;
   try {
-    const OutputGrads go{g_features, g_alpha, g_normal, g_depth, g_median, g_distortion};
-    const InputGrads gi{means, quats, scales, opacities, features, background, means2d};
+    const OutputGrads go{g->g_features, g->g_alpha, g->g_normal, g->g_depth, g->g_median,
+                         g->g_distortion};
+    const InputGrads gi{g->d_means, g->d_quats, g->d_scales, g->d_opacities, g->d_features,
+                        g->d_background, g->d_means2d};
     composite_backward(*static_cast<Plan*>(handle), go, gi);
-    return 0;
+    return MR_OK;
   } catch (...) {
-    return 1;
+    return MR_NO_MEMORY;
   }
 }
 

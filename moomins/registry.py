@@ -11,6 +11,9 @@ and scene readers.
   registry (``moomins.rasterizers``, ``moomins.segmenters``, ``moomins.initialisers``,
   ``moomins.surfel_initialisers``, ``moomins.scene_readers``). An entry point may name a module (importing it registers its parts)
   or an object, which is then registered under the entry point's name.
+* An alias is a name that stands for another part, chosen when it is looked up
+  (``RASTERIZERS.alias("auto", choose_backend)``): :meth:`Registry.resolve` is the one place
+  that turns it into a part's name, and :meth:`Registry.get` returns that part.
 * Looking up a name nobody registered raises :class:`~moomins.errors.UnknownNameError` listing
   every known name.
 """
@@ -43,6 +46,7 @@ class Registry:
         self.group = group
         self._builtin_modules = builtin_modules
         self._table: dict[str, Any] = {}
+        self._aliases: dict[str, Callable[[], str]] = {}
         self._loaded = False
 
     def register(self, name: str) -> Callable[[T], T]:
@@ -58,6 +62,8 @@ class Registry:
         """Register ``obj`` under ``name``; a second, different object under one name is an error."""
         if not isinstance(name, str) or not name:
             raise ConfigError(f"a {self.kind} needs a non-empty string name, got {name!r}")
+        if name in self._aliases:
+            raise ConfigError(f"{name!r} is an alias of a {self.kind}; it cannot also be a {self.kind}")
         known = self._table.get(name)
         if known is not None and known is not obj:
             raise ConfigError(
@@ -65,25 +71,43 @@ class Registry:
             )
         self._table[name] = obj
 
-    def get(self, name: str) -> Any:
-        """The part registered as ``name``; unknown names raise with the list of known ones."""
+    def alias(self, name: str, resolve: Callable[[], str]) -> None:
+        """Let ``name`` stand for the part whose name ``resolve()`` returns at lookup time."""
+        if name in self._table:
+            raise ConfigError(f"{name!r} is a {self.kind} already; it cannot also be an alias")
+        self._aliases[name] = resolve
+
+    def resolve(self, name: str) -> str:
+        """The registered name ``name`` stands for: an alias's choice, any other name itself."""
         self._load()
+        resolve = self._aliases.get(name)
+        return resolve() if resolve is not None else name
+
+    def get(self, name: str) -> Any:
+        """The part registered as ``name`` (or chosen by the alias ``name``); unknown names raise
+        with the list of known ones."""
+        resolved = self.resolve(name)
         try:
-            return self._table[name]
+            return self._table[resolved]
         except KeyError:
-            known = ", ".join(sorted(self._table)) or "(none)"
+            known = ", ".join(sorted([*self._table, *self._aliases])) or "(none)"
             raise UnknownNameError(
-                f"unknown {self.kind} {name!r}; known {self.kind}s: {known}"
+                f"unknown {self.kind} {resolved!r}; known {self.kind}s: {known}"
             ) from None
 
     def names(self) -> list[str]:
-        """Every registered name, sorted."""
+        """Every registered name, sorted (aliases are not parts: see :meth:`aliases`)."""
         self._load()
         return sorted(self._table)
 
+    def aliases(self) -> list[str]:
+        """Every alias, sorted."""
+        self._load()
+        return sorted(self._aliases)
+
     def __contains__(self, name: object) -> bool:
         self._load()
-        return name in self._table
+        return name in self._table or name in self._aliases
 
     def __iter__(self) -> Iterator[str]:
         return iter(self.names())
@@ -136,7 +160,8 @@ def _describe(obj: Any) -> str:
 RASTERIZERS = Registry(
     "rasterizer",
     "moomins.rasterizers",
-    ("moomins.rasterizers.torch_backend", "moomins.rasterizers.cpu", "moomins.rasterizers.gsplat_backend"),
+    ("moomins.rasterizers.torch", "moomins.rasterizers.cpu", "moomins.rasterizers.gsplat_backend",
+     "moomins.rasterizers.auto"),
 )
 SEGMENTERS = Registry("segmenter", "moomins.segmenters", ("moomins.init.segmentation",))
 # Scene initialisers give the starting poses and geometry (gt_noise, sfm, sfm_plain); surfel

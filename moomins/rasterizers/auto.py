@@ -1,7 +1,9 @@
-"""``get_rasterizer("auto")``: the fastest backend that can run here, chosen once and logged.
+"""The rasterizer alias "auto": the fastest backend that can run here, chosen once and logged.
 
 Order: "gsplat" where CUDA is available and gsplat imports; else the compiled "cpu" backend where
 ``moomins.rasterizers.cpu.cpu_available()`` says it builds and loads; else "torch" (always works).
+Importing this module registers the alias (``RASTERIZERS.alias("auto", choose_backend)``), so
+``RASTERIZERS.resolve("auto")`` is the one place that resolves it.
 """
 
 from __future__ import annotations
@@ -9,6 +11,9 @@ from __future__ import annotations
 import importlib
 import logging
 from typing import Optional
+
+from moomins.rasterizers import gsplat_backend
+from moomins.registry import RASTERIZERS
 
 log = logging.getLogger(__name__)
 
@@ -35,9 +40,7 @@ def choose_backend(refresh: bool = False) -> str:
     global _CHOICE
     if _CHOICE is not None and not refresh:
         return _CHOICE[0]
-    from moomins.rasterizers.gsplat_backend import gsplat_unavailable_reason
-
-    gsplat_why = gsplat_unavailable_reason()
+    gsplat_why = gsplat_backend.gsplat_unavailable_reason()
     if gsplat_why is None:
         choice = ("gsplat", "CUDA is available and gsplat imports")
     else:
@@ -50,5 +53,7 @@ def choose_backend(refresh: bool = False) -> str:
     log.info("rasterizer=auto chose %r: %s", choice[0], choice[1])
     return choice[0]
 
+
+RASTERIZERS.alias("auto", choose_backend)
 
 __all__ = ["choose_backend"]

@@ -57,21 +57,30 @@ Outputs (:class:`RasterOutput`):
                       surfel parallel to the image plane, in NDC units (pixel gradient x W/2,
                       x H/2), so that tau = 0.0002 means what it means there.
     visible (M,)      bool, the surfel took part (radius > 0 in 3DGS terms).
-    meta (dict)       backend extras: at least ``centers`` (M,2) pixels, ``depths`` (M,) centre
-                      depths, ``n_pairs`` (int) pixel-surfel pairs evaluated, ``backend`` (str).
+    meta              :class:`RasterMeta`: ``centers`` (M,2) pixels, ``depths`` (M,) centre depths
+                      (both detached), ``n_pairs`` (int) pixel-surfel pairs evaluated, ``backend``
+                      (str), and ``extras``, backend-specific diagnostics outside the contract.
 
 Every output is differentiable w.r.t. means, quats, scales, opacities, features and background.
+
+Forms. :class:`RasterInputs` is the same call as one value (``inputs.render(rasterize)``). A
+backend is written on it (``render(inputs, *, options...)``) and :func:`functional` gives it the
+functional signature above, so the argument list is spelled out once (:class:`Rasterizer`);
+:func:`check_inputs` validates it. :func:`get_rasterizer` and :func:`resolve_name` look names up
+in ``moomins.registry.RASTERIZERS``, which resolves the alias "auto" (``auto.py``).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Optional, Protocol
+import inspect
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Callable, Optional, Protocol
 
 import torch
 from torch import Tensor
 
 from moomins.errors import ConfigError
+from moomins.registry import RASTERIZERS
 
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
@@ -79,6 +88,19 @@ T_STOP = 1e-4
 LOWPASS_INV_SQUARE = 2.0  # rho_2d = 2 |d|^2, 2DGS's FilterInvSquare
 PARALLEL_RATIO = 1e4  # q_x^2 + q_y^2 >= PARALLEL_RATIO q_z^2: the ray grazes the splat plane
 MEDIAN_T = 0.5
+DEFAULT_NEAR = 0.01
+DEFAULT_FAR = 1e10
+
+
+@dataclass(frozen=True)
+class RasterMeta:
+    """What a backend reports beside the images (the ``meta`` of gsplat's ``rasterization_2dgs``)."""
+
+    centers: Tensor  # (M,2) projected centres in pixels (OpenCV centres), detached
+    depths: Tensor  # (M,) centre depths, detached
+    n_pairs: int  # pixel-surfel pairs the backend evaluated
+    backend: str  # the registered name of the backend that rendered
+    extras: dict[str, Any] = field(default_factory=dict)  # backend-specific, not part of the contract
 
 
 @dataclass
@@ -93,11 +115,11 @@ class RasterOutput:
     distortion: Tensor
     means2d: Tensor
     visible: Tensor
-    meta: dict[str, Any] = field(default_factory=dict)
+    meta: RasterMeta
 
 
 class Rasterizer(Protocol):
-    """The call signature of a backend."""
+    """The call signature of a backend: the one place the contract's argument list is written."""
 
     def __call__(
         self,
@@ -110,55 +132,9 @@ class Rasterizer(Protocol):
         width: int,
         height: int,
         background: Optional[Tensor] = None,
-        near: float = 0.01,
-        far: float = 1e10,
+        near: float = DEFAULT_NEAR,
+        far: float = DEFAULT_FAR,
     ) -> RasterOutput: ...
-
-
-def check_inputs(
-    means: Tensor,
-    quats: Tensor,
-    scales: Tensor,
-    opacities: Tensor,
-    features: Tensor,
-    K: Tensor,
-    width: int,
-    height: int,
-    background: Optional[Tensor],
-    near: float,
-    far: float,
-) -> None:
-    """Raise :class:`ConfigError` naming the argument whose shape or value breaks the contract."""
-    m = means.shape[0] if means.dim() == 2 else -1
-    expected = {
-        "means": (means, (m, 3)),
-        "quats": (quats, (m, 4)),
-        "scales": (scales, (m, 2)),
-        "opacities": (opacities, (m,)),
-        "K": (K, (3, 3)),
-    }
-    for name, (tensor, shape) in expected.items():
-        if tuple(tensor.shape) != shape:
-            raise ConfigError(f"rasterizer: {name} must have shape {shape}, got {tuple(tensor.shape)}")
-    if features.dim() != 2 or features.shape[0] != m or features.shape[1] < 1:
-        raise ConfigError(f"rasterizer: features must have shape ({m}, D>=1), got {tuple(features.shape)}")
-    if background is not None and tuple(background.shape) != (features.shape[1],):
-        raise ConfigError(
-            f"rasterizer: background must have shape ({features.shape[1]},), got {tuple(background.shape)}"
-        )
-    devices = {t.device for t in (means, quats, scales, opacities, features, K)}
-    if len(devices) != 1:
-        raise ConfigError(f"rasterizer: all inputs must be on one device, got {sorted(map(str, devices))}")
-    if int(width) <= 0 or int(height) <= 0:
-        raise ConfigError(f"rasterizer: image size must be positive, got {width}x{height}")
-    if not (0.0 < near < far):
-        raise ConfigError(f"rasterizer: need 0 < near < far, got near={near}, far={far}")
-
-
-def ndc_from_pixels(centers: Tensor, width: int, height: int) -> Tensor:
-    """Pixel coordinates (OpenCV centres) → NDC, the inverse of 3DGS's ``ndc2Pix``."""
-    size = centers.new_tensor([float(width), float(height)])
-    return (2.0 * centers + 1.0) / size - 1.0
 
 
 @dataclass(frozen=True)
@@ -176,8 +152,8 @@ class RasterInputs:
     width: int
     height: int
     background: Optional[Tensor] = None  # (D,) or None
-    near: float = 0.01
-    far: float = 1e10
+    near: float = DEFAULT_NEAR
+    far: float = DEFAULT_FAR
 
     def args(self) -> tuple:
         """The positional arguments of ``rasterize(...)`` in contract order."""
@@ -192,16 +168,87 @@ class RasterInputs:
         """``rasterize(*self.args(), **self.kwargs())``."""
         return rasterize(*self.args(), **self.kwargs())
 
+    @property
+    def n_surfels(self) -> int:
+        """M, the number of surfels."""
+        return int(self.means.shape[0])
+
+    def to(self, dtype: Optional[torch.dtype] = None,
+           device: Optional[torch.device | str] = None) -> "RasterInputs":
+        """The same inputs with every tensor (K and the background included) cast to ``dtype``
+        and/or moved to ``device``; None keeps what each tensor has."""
+        moved = {f.name: getattr(self, f.name).to(device=device, dtype=dtype)
+                 for f in fields(self) if isinstance(getattr(self, f.name), Tensor)}
+        return replace(self, **moved)
+
+
+_CONTRACT = tuple(inspect.signature(Rasterizer.__call__).parameters.values())[1:]  # without self
+
+
+def functional(render: Callable[..., RasterOutput]) -> Rasterizer:
+    """The functional form of a backend written as ``render(inputs, *, options...)``.
+
+    The result takes the contract's arguments (:class:`Rasterizer`, positional or by keyword) and
+    ``render``'s keyword-only options, packs the former into one :class:`RasterInputs` and calls
+    ``render``; its ``inspect.signature``, name and docstring are the full call's and ``render``'s.
+    """
+    options = [p for p in inspect.signature(render).parameters.values() if p.kind is p.KEYWORD_ONLY]
+    signature = inspect.Signature([*_CONTRACT, *options], return_annotation=RasterOutput)
+
+    def rasterize(*args: Any, **kwargs: Any) -> RasterOutput:
+        bound = signature.bind(*args, **kwargs)
+        bound.apply_defaults()
+        values = bound.arguments
+        inputs = RasterInputs(**{p.name: values[p.name] for p in _CONTRACT})
+        return render(inputs, **{p.name: values[p.name] for p in options})
+
+    rasterize.__signature__ = signature  # type: ignore[attr-defined]
+    for attribute in ("__module__", "__name__", "__qualname__", "__doc__"):
+        setattr(rasterize, attribute, getattr(render, attribute))
+    return rasterize  # type: ignore[return-value]
+
+
+def check_inputs(inputs: RasterInputs) -> None:
+    """Raise :class:`ConfigError` naming the argument whose shape or value breaks the contract."""
+    means, features, background = inputs.means, inputs.features, inputs.background
+    m = means.shape[0] if means.dim() == 2 else -1
+    expected = {
+        "means": (means, (m, 3)),
+        "quats": (inputs.quats, (m, 4)),
+        "scales": (inputs.scales, (m, 2)),
+        "opacities": (inputs.opacities, (m,)),
+        "K": (inputs.K, (3, 3)),
+    }
+    for name, (tensor, shape) in expected.items():
+        if tuple(tensor.shape) != shape:
+            raise ConfigError(f"rasterizer: {name} must have shape {shape}, got {tuple(tensor.shape)}")
+    if features.dim() != 2 or features.shape[0] != m or features.shape[1] < 1:
+        raise ConfigError(f"rasterizer: features must have shape ({m}, D>=1), got {tuple(features.shape)}")
+    if background is not None and tuple(background.shape) != (features.shape[1],):
+        raise ConfigError(
+            f"rasterizer: background must have shape ({features.shape[1]},), got {tuple(background.shape)}"
+        )
+    devices = {t.device for t in (means, inputs.quats, inputs.scales, inputs.opacities, features, inputs.K)}
+    if len(devices) != 1:
+        raise ConfigError(f"rasterizer: all inputs must be on one device, got {sorted(map(str, devices))}")
+    width, height, near, far = inputs.width, inputs.height, inputs.near, inputs.far
+    if int(width) <= 0 or int(height) <= 0:
+        raise ConfigError(f"rasterizer: image size must be positive, got {width}x{height}")
+    if not (0.0 < near < far):
+        raise ConfigError(f"rasterizer: need 0 < near < far, got near={near}, far={far}")
+
+
+def ndc_from_pixels(centers: Tensor, width: int, height: int) -> Tensor:
+    """Pixel coordinates (OpenCV centres) → NDC, the inverse of 3DGS's ``ndc2Pix``."""
+    size = centers.new_tensor([float(width), float(height)])
+    return (2.0 * centers + 1.0) / size - 1.0
+
 
 def resolve_name(name: str) -> str:
     """The concrete backend a rasterizer name stands for: "auto" becomes the fastest backend that
-    runs here (``auto.choose_backend``, chosen once and logged), any other name is itself. The one
-    place where "auto" is resolved."""
-    if name != "auto":
-        return name
-    from moomins.rasterizers.auto import choose_backend
-
-    return choose_backend()
+    runs here (``auto.choose_backend``, chosen once and logged), any other name is itself. The
+    registry's :meth:`~moomins.registry.Registry.resolve` is the one place that resolves it."""
+    return RASTERIZERS.resolve(name)
 
 
 def get_rasterizer(name: str) -> Rasterizer:
@@ -211,6 +258,4 @@ def get_rasterizer(name: str) -> Rasterizer:
     else the compiled cpu backend where it builds, else torch. Unknown names raise
     :class:`~moomins.errors.UnknownNameError` listing the known ones.
     """
-    from moomins.registry import RASTERIZERS
-
-    return RASTERIZERS.get(resolve_name(name))
+    return RASTERIZERS.get(name)

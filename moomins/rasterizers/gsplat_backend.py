@@ -35,7 +35,14 @@ import torch
 from torch import Tensor
 
 from moomins.errors import BackendUnavailableError
-from moomins.rasterizers.base import RasterOutput, check_inputs, ndc_from_pixels
+from moomins.rasterizers.base import (
+    RasterInputs,
+    RasterMeta,
+    RasterOutput,
+    check_inputs,
+    functional,
+    ndc_from_pixels,
+)
 from moomins.registry import RASTERIZERS
 
 _UNAVAILABLE = ("rasterizer 'gsplat' cannot run here: {why}. Use rasterizer=torch (exact, CPU "
@@ -54,35 +61,25 @@ def gsplat_unavailable_reason() -> Optional[str]:
 
 
 @RASTERIZERS.register("gsplat")
-def rasterize_gsplat(
-    means: Tensor,
-    quats: Tensor,
-    scales: Tensor,
-    opacities: Tensor,
-    features: Tensor,
-    K: Tensor,
-    width: int,
-    height: int,
-    background: Optional[Tensor] = None,
-    near: float = 0.01,
-    far: float = 1e10,
-) -> RasterOutput:
+@functional
+def rasterize_gsplat(inputs: RasterInputs) -> RasterOutput:
     """Rasterise with ``gsplat.rasterization_2dgs`` (see the module docstring for the mapping)."""
     why = gsplat_unavailable_reason()
-    if why is None and not means.is_cuda:
-        why = f"the inputs are on {means.device}, not on a CUDA device"
+    if why is None and not inputs.means.is_cuda:
+        why = f"the inputs are on {inputs.means.device}, not on a CUDA device"
     if why is not None:
         raise BackendUnavailableError(_UNAVAILABLE.format(why=why))
-    check_inputs(means, quats, scales, opacities, features, K, width, height, background, near, far)
+    check_inputs(inputs)
     gsplat = importlib.import_module("gsplat")
-    return _rasterize(gsplat.rasterization_2dgs, means, quats, scales, opacities, features, K,
-                      int(width), int(height), background, near, far)
+    return _rasterize(gsplat.rasterization_2dgs, inputs)
 
 
-def _rasterize(raster_fn: Any, means: Tensor, quats: Tensor, scales: Tensor, opacities: Tensor,
-               features: Tensor, K: Tensor, width: int, height: int, background: Optional[Tensor],
-               near: float, far: float) -> RasterOutput:
+def _rasterize(raster_fn: Any, inputs: RasterInputs) -> RasterOutput:
     """The mapping itself, with gsplat's function passed in (so it can be tested without CUDA)."""
+    means, quats, scales, opacities, features, K = (
+        inputs.means, inputs.quats, inputs.scales, inputs.opacities, inputs.features, inputs.K)
+    width, height, background = int(inputs.width), int(inputs.height), inputs.background
+    near, far = inputs.near, inputs.far
     dtype = torch.float32  # gsplat's kernels are float32
     n_feat = features.shape[1]
     ks = K.to(dtype).clone()
@@ -90,14 +87,14 @@ def _rasterize(raster_fn: Any, means: Tensor, quats: Tensor, scales: Tensor, opa
     ks[1, 2] += 0.5
     scales3 = torch.cat([scales.to(dtype), torch.ones_like(scales[:, :1], dtype=dtype)], 1)  # 3rd unused
     viewmats = torch.eye(4, dtype=dtype, device=means.device)[None]
-    colors, alphas, normals, _, distort, median, meta = raster_fn(
+    colors, alphas, normals, _, distort, median, info = raster_fn(  # info: gsplat's meta dict
         means.to(dtype), quats.to(dtype), scales3, opacities.to(dtype), features.to(dtype)[None],
         viewmats, ks[None], width, height, near_plane=near, far_plane=far, render_mode="RGB+ED",
         distloss=True, backgrounds=None if background is None else background.to(dtype)[None],
     )
-    centers = meta["means2d"][0].detach() - 0.5  # back to moomins' pixel-centre convention
+    centers = info["means2d"][0].detach() - 0.5  # back to moomins' pixel-centre convention
     means2d = ndc_from_pixels(centers, width, height).detach().requires_grad_(True)
-    densify = meta["gradient_2dgs"]
+    densify = info["gradient_2dgs"]
     half = torch.tensor([width / 2.0, height / 2.0], dtype=dtype, device=means.device)
 
     def to_means2d(grad: Tensor) -> None:
@@ -106,10 +103,10 @@ def _rasterize(raster_fn: Any, means: Tensor, quats: Tensor, scales: Tensor, opa
 
     if densify.requires_grad:
         densify.register_hook(to_means2d)
-    radii = meta["radii"][0]
+    radii = info["radii"][0]
     visible = (radii > 0).all(-1) if radii.dim() == 2 else radii > 0
-    tiles = meta.get("tiles_per_gauss")
-    tile = int(meta.get("tile_size", 16))
+    tiles = info.get("tiles_per_gauss")
+    tile = int(info.get("tile_size", 16))
     n_pairs = int(tiles.sum()) * tile * tile if tiles is not None else 0
     return RasterOutput(
         features=colors[0, ..., :n_feat],
@@ -120,8 +117,8 @@ def _rasterize(raster_fn: Any, means: Tensor, quats: Tensor, scales: Tensor, opa
         distortion=distort[0] if distort is not None else torch.zeros_like(alphas[0]),
         means2d=means2d,
         visible=visible,
-        meta={"centers": centers, "depths": meta["depths"][0].detach(), "n_pairs": n_pairs,
-              "backend": "gsplat", "radii": radii},
+        meta=RasterMeta(centers=centers, depths=info["depths"][0].detach(), n_pairs=n_pairs,
+                        backend="gsplat", extras={"radii": radii}),
     )
 
 

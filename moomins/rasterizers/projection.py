@@ -1,7 +1,8 @@
 """Projection of camera-frame surfels to ray transforms and screen footprints (differentiable).
 
 Shared by every moomins backend: the per-pixel compositing is what differs between them, the
-projection is plain torch with autograd. The definitions follow ``base.py``.
+projection is plain torch with autograd. The definitions follow ``base.py``; rotations come from
+``moomins.geometry.quaternion_to_matrix`` (any norm, wxyz).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from moomins.geometry import quaternion_to_matrix
 from moomins.rasterizers.base import ALPHA_MIN, ndc_from_pixels
 
 
@@ -41,20 +43,6 @@ class ProjectedSurfels:
     visible: Tensor
     means2d: Tensor
     order: Tensor
-
-
-def quaternion_to_matrix(quats: Tensor) -> Tensor:
-    """(M,4) wxyz quaternions (any norm) → (M,3,3) rotation matrices."""
-    q = quats / quats.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(q.shape[:-1] + (3, 3))
 
 
 def project_surfels(
@@ -175,4 +163,4 @@ def ndc_depth(depth: Tensor, near: float, far: float) -> Tensor:
     return (far / (far - near)) * (1.0 - near / depth)
 
 
-__all__ = ["ProjectedSurfels", "project_surfels", "quaternion_to_matrix", "footprint_boxes", "ndc_depth"]
+__all__ = ["ProjectedSurfels", "project_surfels", "footprint_boxes", "ndc_depth"]

@@ -3,22 +3,23 @@
 Pipeline (each step its own module):
     1. ``projection.project_surfels``: ray transforms, camera-facing normals, centres, footprint
        boxes, visibility, depth order (shared with every backend; autograd).
-    2. ``torch_binning.bin_surfels``: per 4x4 tile the surfels whose exact footprint reaches it,
+    2. ``binning.bin_surfels``: per 4x4 tile the surfels whose exact footprint reaches it,
        in compositing order (no autograd; integer work).
-    3. ``torch_composite``: front-to-back compositing in (tiles x list block x tile pixels)
-       blocks (the pair math is ``torch_pairs``) with a custom backward that recomputes each
-       block instead of storing pairs; ``torch_parallel`` runs chunks of tiles on CPU threads.
+    3. ``composite``: front-to-back compositing in (tiles x list block x tile pixels)
+       blocks (the pair math is ``pairs``) with a custom backward (``composite_backward``)
+       that recomputes each block instead of storing pairs; ``parallel`` runs chunks of tiles
+       on CPU threads.
 
 The per-surfel parameters handed to step 3 (the homogeneous-plane intersection written about
-the projected centre, see ``torch_pairs``) are built here with autograd, so gradients reach
+the projected centre, see ``pairs``) are built here with autograd, so gradients reach
 means, quats, scales, opacities, features, the background and ``means2d`` through ordinary torch.
 
 Memory: the blocks in flight hold at most ``memory_budget_mb`` worth of per-pair temporaries
-(shared by the CPU worker threads, see ``torch_parallel``); what the forward keeps for the
+(shared by the CPU worker threads, see ``parallel``); what the forward keeps for the
 backward is per pixel and per (surfel, tile) entry, never per pair.
 
 Threads: on CPU, chunks of tiles run on ``torch.get_num_threads()`` worker threads with torch's
-intra-op threads set to 1 for the duration of the call (see ``torch_parallel`` for why).
+intra-op threads set to 1 for the duration of the call (see ``parallel`` for why).
 """
 
 from __future__ import annotations
@@ -28,39 +29,26 @@ from typing import Any, Optional
 import torch
 from torch import Tensor
 
-from moomins.rasterizers.base import RasterOutput, check_inputs
+from moomins.rasterizers.base import RasterInputs, RasterMeta, RasterOutput, check_inputs, functional
 from moomins.rasterizers.projection import ProjectedSurfels, project_surfels
-from moomins.rasterizers.torch_binning import TileBins, bin_surfels
-from moomins.rasterizers.torch_parallel import ChunkWorkers, IntraOpGate
-from moomins.rasterizers.torch_composite import (
-    CompositeResult,
-    Schedule,
-    composite_backward,
-    composite_forward,
-)
-from moomins.rasterizers.torch_pairs import N_GEO, dummy_geo_row
+from moomins.rasterizers.torch.binning import TileBins, bin_surfels
+from moomins.rasterizers.torch.parallel import ChunkWorkers, IntraOpGate
+from moomins.rasterizers.torch.composite import CompositeResult, Schedule, composite_forward
+from moomins.rasterizers.torch.composite_backward import composite_backward
+from moomins.rasterizers.torch.pairs import N_GEO, dummy_geo_row
 from moomins.registry import RASTERIZERS
 
 DEFAULT_TILE = 4
 DEFAULT_BLOCK = 16
 DEFAULT_MEMORY_BUDGET_MB = 32.0  # shared by the CPU workers: ~16 MB each on 2 threads
-# Per-pair buffers of a backward block (torch_composite's workspace: 19 planes + a 7-plane stack).
+# Per-pair buffers of a backward block (the workspace of ``composite``: 19 planes + a 7-plane stack).
 _TEMPORARIES_PER_PAIR = 28
 
 
 @RASTERIZERS.register("torch")
+@functional
 def rasterize_torch(
-    means: Tensor,
-    quats: Tensor,
-    scales: Tensor,
-    opacities: Tensor,
-    features: Tensor,
-    K: Tensor,
-    width: int,
-    height: int,
-    background: Optional[Tensor] = None,
-    near: float = 0.01,
-    far: float = 1e10,
+    inputs: RasterInputs,
     *,
     tile: int = DEFAULT_TILE,
     block: int = DEFAULT_BLOCK,
@@ -73,16 +61,18 @@ def rasterize_torch(
     ``memory_budget_mb`` (bound on the per-pair working memory in flight, forward or backward),
     ``workers`` (CPU threads for chunks of tiles; default ``torch.get_num_threads()``).
     """
-    check_inputs(means, quats, scales, opacities, features, K, width, height, background, near, far)
-    width, height = int(width), int(height)
+    check_inputs(inputs)
+    width, height = int(inputs.width), int(inputs.height)
+    near, far, K, background = inputs.near, inputs.far, inputs.K, inputs.background
     n_workers = workers
-    dtype = means.dtype
+    dtype = inputs.means.dtype
     itemsize = torch.finfo(dtype).bits // 8
     bg = background.to(dtype) if background is not None else None
-    meta: dict[str, Any] = {}
+    report: dict[str, int] = {}  # filled by the forward pass: n_pairs
     # The projection's autograd backward runs between these gates with one intra-op thread.
-    gate = IntraOpGate(means.device)
-    means, quats, scales, opacities, features = gate.inputs(means, quats, scales, opacities, features)
+    gate = IntraOpGate(inputs.means.device)
+    means, quats, scales, opacities, features = gate.inputs(
+        inputs.means, inputs.quats, inputs.scales, inputs.opacities, inputs.features)
     with ChunkWorkers(means.device, n_workers) as workers:
         proj = project_surfels(means, quats, scales, opacities, K, width, height, near, far)
         gate.watch(proj.means2d)
@@ -97,21 +87,19 @@ def rasterize_torch(
         # A block is at least one tile; below that, the list step shrinks to fit the budget.
         block = max(1, min(block, pairs_per_block // (tile * tile)))
         setup = (width, height, near, far, block, pairs_per_block, features.shape[1], workers.workers)
-        outs = _Composite.apply(geo, vals, bg, bins, setup, meta, workers)
+        outs = _Composite.apply(geo, vals, bg, bins, setup, report, workers)
     feat, alpha, normal, depth, median, distortion = outs
     return RasterOutput(
         features=feat, alpha=alpha, normal=normal, depth=depth, median_depth=median,
         distortion=distortion, means2d=proj.means2d, visible=proj.visible,
-        meta={
-            "centers": proj.centers.detach(), "depths": proj.depths.detach(),
-            "n_pairs": meta["n_pairs"], "n_entries": bins.n_entries, "backend": "torch",
-            "tile": tile,
-        },
+        meta=RasterMeta(centers=proj.centers.detach(), depths=proj.depths.detach(),
+                        n_pairs=report["n_pairs"], backend="torch",
+                        extras={"n_entries": bins.n_entries, "tile": tile}),
     )
 
 
 def _geo_params(proj: ProjectedSurfels) -> Tensor:
-    """(M+1, N_GEO) per-surfel parameters (``torch_composite.GEO_COLUMNS``) plus the dummy row."""
+    """(M+1, N_GEO) per-surfel parameters (``pairs.GEO_COLUMNS``) plus the dummy row."""
     ray = proj.ray_transforms
     tu, tv, tw = ray[:, 0], ray[:, 1], ray[:, 2]
     col_x = torch.linalg.cross(tv, tw, dim=-1)  # dq/dx
@@ -135,14 +123,14 @@ def _geo_params(proj: ProjectedSurfels) -> Tensor:
 
 
 class _Composite(torch.autograd.Function):
-    """Per-pixel outputs from per-surfel parameters; backward recomputes (see torch_composite)."""
+    """Per-pixel outputs from per-surfel parameters; backward recomputes (see ``composite``)."""
 
     @staticmethod
     def forward(ctx: Any, geo: Tensor, vals: Tensor, background: Optional[Tensor], bins: TileBins,
-                setup: tuple, meta: dict, workers: ChunkWorkers) -> tuple[Tensor, ...]:
+                setup: tuple, report: dict, workers: ChunkWorkers) -> tuple[Tensor, ...]:
         width, height, near, far, block, pairs_per_block, n_feat, _ = setup
         res, schedule = composite_forward(geo, vals, bins, near, far, block, pairs_per_block, workers)
-        meta["n_pairs"] = res.n_pairs
+        report["n_pairs"] = res.n_pairs
         ctx.save_for_backward(geo, vals, background)
         ctx.state = (bins, res, schedule, setup)
         image = lambda x, fill=0.0: _to_image(x, schedule, bins, width, height, fill)  # noqa: E731

@@ -22,7 +22,7 @@ import torch
 from torch import Tensor
 
 from moomins.rasterizers.projection import ProjectedSurfels
-from moomins.rasterizers.torch_parallel import ChunkWorkers
+from moomins.rasterizers.torch.parallel import ChunkWorkers
 
 # Widening of the solved row intervals, in pixels: absorbs float rounding of the closed form.
 INTERVAL_MARGIN_PX = 0.05

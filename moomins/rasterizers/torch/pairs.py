@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from moomins.rasterizers.base import ALPHA_MAX, PARALLEL_RATIO, T_STOP
-from moomins.rasterizers.torch_binning import TileBins
+from moomins.rasterizers.torch.binning import TileBins
 
 GEO_COLUMNS = ("A00", "A01", "A10", "A11", "A20", "A21", "qzc", "det", "cx", "cy", "zc", "opacity")
 N_GEO = len(GEO_COLUMNS)

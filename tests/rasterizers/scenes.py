@@ -1,7 +1,8 @@
 """Tiny random scenes for rasterizer tests, one family per hard case of the 2DGS definitions.
 
-Every builder returns a :class:`Scene` (camera-frame surfels + camera), float64 unless asked,
-deterministic in ``seed``. Shared with the compiled backend's tests: import the family you need
+Every builder returns a :class:`~moomins.rasterizers.RasterInputs` (camera-frame surfels +
+camera, ``scene.render(rasterize)`` runs a backend on it), float64 unless asked, deterministic in
+``seed``. Shared with the compiled backend's tests: import the family you need
 or iterate :data:`FAMILIES` (name -> builder).
 
     overlapping   many surfels piled on a few image points (ordering, weights, distortion)
@@ -19,46 +20,14 @@ per-pair alpha >= 1/255 and depth >= near mask), ``rel_err``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
-from typing import Callable, Optional
+from dataclasses import replace
+from typing import Callable
 
 import torch
 from torch import Tensor
 
 from moomins.geometry import matrix_to_quaternion
-
-
-@dataclass
-class Scene:
-    means: Tensor
-    quats: Tensor
-    scales: Tensor
-    opacities: Tensor
-    features: Tensor
-    K: Tensor
-    width: int
-    height: int
-    background: Optional[Tensor] = None
-    near: float = 0.01
-    far: float = 1e10
-
-    def args(self) -> tuple:
-        """Positional arguments of ``rasterize(...)`` in contract order."""
-        return (self.means, self.quats, self.scales, self.opacities, self.features, self.K,
-                self.width, self.height)
-
-    def kwargs(self) -> dict:
-        return {"background": self.background, "near": self.near, "far": self.far}
-
-    def to(self, dtype: torch.dtype = torch.float64, device: str = "cpu") -> "Scene":
-        cast = lambda t: None if t is None else t.to(device=device, dtype=dtype)  # noqa: E731
-        return replace(self, means=cast(self.means), quats=cast(self.quats), scales=cast(self.scales),
-                       opacities=cast(self.opacities), features=cast(self.features), K=cast(self.K),
-                       background=cast(self.background))
-
-    @property
-    def n(self) -> int:
-        return int(self.means.shape[0])
+from moomins.rasterizers import RasterInputs
 
 
 def intrinsics(width: int, height: int, focal: float) -> Tensor:
@@ -90,13 +59,13 @@ def quats_with_normal(normals: Tensor, g: torch.Generator) -> Tensor:
 
 def _base(g: torch.Generator, n: int, width: int, height: int, focal: float, margin: float = 0.0,
           z_range: tuple[float, float] = (2.0, 4.0), px_sigma: tuple[float, float] = (0.6, 2.5),
-          channels: int = 3) -> Scene:
+          channels: int = 3) -> RasterInputs:
     K = intrinsics(width, height, focal)
     px = -margin + torch.rand(n, generator=g, dtype=torch.float64) * (width - 1 + 2 * margin)
     py = -margin + torch.rand(n, generator=g, dtype=torch.float64) * (height - 1 + 2 * margin)
     z = z_range[0] + torch.rand(n, generator=g, dtype=torch.float64) * (z_range[1] - z_range[0])
     sigma_px = px_sigma[0] + torch.rand(n, 2, generator=g, dtype=torch.float64) * (px_sigma[1] - px_sigma[0])
-    return Scene(
+    return RasterInputs(
         means=_unproject(px, py, z, K),
         quats=_random_quats(g, n),
         scales=sigma_px * z[:, None] / focal,
@@ -106,17 +75,16 @@ def _base(g: torch.Generator, n: int, width: int, height: int, focal: float, mar
     )
 
 
-def overlapping(seed: int = 0, n: int = 24, width: int = 13, height: int = 11) -> Scene:
+def overlapping(seed: int = 0, n: int = 24, width: int = 13, height: int = 11) -> RasterInputs:
     """Surfels piled onto three image points at different depths."""
     g = torch.Generator().manual_seed(seed)
     s = _base(g, n, width, height, focal=14.0)
     spots = torch.tensor([[4.0, 4.0], [8.5, 6.0], [6.0, 7.5]], dtype=torch.float64)
     pick = spots[torch.randint(0, 3, (n,), generator=g)] + 0.8 * torch.randn(n, 2, generator=g, dtype=torch.float64)
-    s.means = _unproject(pick[:, 0], pick[:, 1], s.means[:, 2], s.K)
-    return s
+    return replace(s, means=_unproject(pick[:, 0], pick[:, 1], s.means[:, 2], s.K))
 
 
-def edge_on(seed: int = 0, n: int = 14, width: int = 12, height: int = 10) -> Scene:
+def edge_on(seed: int = 0, n: int = 14, width: int = 12, height: int = 10) -> RasterInputs:
     """Normals nearly perpendicular to the viewing ray, and two exactly so.
 
     The exact ones use quaternions whose rotation matrices are exact in floating point
@@ -129,58 +97,53 @@ def edge_on(seed: int = 0, n: int = 14, width: int = 12, height: int = 10) -> Sc
     side = torch.linalg.cross(ray, torch.randn(n, 3, generator=g, dtype=torch.float64), dim=-1)
     side = side / side.norm(dim=-1, keepdim=True)
     tilt = 1e-3 * torch.randn(n, 1, generator=g, dtype=torch.float64)
-    s.quats = quats_with_normal(side + tilt * ray, g)
-    s.quats[0] = torch.tensor([0.5, 0.5, 0.5, 0.5], dtype=torch.float64)
-    s.quats[1] = torch.tensor([0.5, -0.5, -0.5, -0.5], dtype=torch.float64)
-    s.means[0, 0] = 0.0
+    quats = quats_with_normal(side + tilt * ray, g)
+    quats[0] = torch.tensor([0.5, 0.5, 0.5, 0.5], dtype=torch.float64)
+    quats[1] = torch.tensor([0.5, -0.5, -0.5, -0.5], dtype=torch.float64)
+    s.means[0, 0] = 0.0  # in place: _base's means are this scene's own tensor
     s.means[1, 1] = 0.0
-    return s
+    return replace(s, quats=quats)
 
 
-def near_plane(seed: int = 0, n: int = 14, width: int = 12, height: int = 10) -> Scene:
+def near_plane(seed: int = 0, n: int = 14, width: int = 12, height: int = 10) -> RasterInputs:
     """near = 1: some centres behind it, some in front with a footprint crossing it."""
     g = torch.Generator().manual_seed(seed)
     s = _base(g, n, width, height, focal=10.0, z_range=(0.6, 1.8), px_sigma=(1.0, 4.0))
-    s.near = 1.0
-    s.far = 50.0
-    # Tilt some strongly so the ray-plane intersections spread in depth across the near plane.
-    s.scales = s.scales * torch.tensor([2.5, 1.0], dtype=torch.float64)
     s.means[-1] = torch.tensor([0.1, -0.1, -1.0], dtype=torch.float64)  # behind the camera
-    return s
+    # Tilt some strongly so the ray-plane intersections spread in depth across the near plane.
+    return replace(s, near=1.0, far=50.0, scales=s.scales * torch.tensor([2.5, 1.0], dtype=torch.float64))
 
 
-def off_screen(seed: int = 0, n: int = 16, width: int = 11, height: int = 9) -> Scene:
+def off_screen(seed: int = 0, n: int = 16, width: int = 11, height: int = 9) -> RasterInputs:
     """Centres up to a few pixels outside the image (footprints cut by the border)."""
     g = torch.Generator().manual_seed(seed)
     return _base(g, n, width, height, focal=11.0, margin=4.0, px_sigma=(0.8, 2.5))
 
 
-def one_tile_stop(seed: int = 0, n: int = 40, width: int = 8, height: int = 8) -> Scene:
+def one_tile_stop(seed: int = 0, n: int = 40, width: int = 8, height: int = 8) -> RasterInputs:
     """Many opaque, broad surfels over one 4x4 tile: every pixel of it reaches T < 1e-4."""
     g = torch.Generator().manual_seed(seed)
     s = _base(g, n, width, height, focal=8.0, px_sigma=(2.0, 4.0))
     pick = 1.5 + torch.rand(n, 2, generator=g, dtype=torch.float64) * 2.0  # over pixels 0..3
-    s.means = _unproject(pick[:, 0], pick[:, 1], s.means[:, 2], s.K)
-    normals = -s.means / s.means.norm(dim=-1, keepdim=True) + 0.3 * torch.randn(n, 3, generator=g, dtype=torch.float64)
-    s.quats = quats_with_normal(normals, g)
-    s.opacities = 0.6 + 0.39 * torch.rand(n, generator=g, dtype=torch.float64)
-    s.opacities[:3] = 1.0  # alpha clamps at 0.99
-    return s
+    means = _unproject(pick[:, 0], pick[:, 1], s.means[:, 2], s.K)
+    normals = -means / means.norm(dim=-1, keepdim=True) + 0.3 * torch.randn(n, 3, generator=g, dtype=torch.float64)
+    quats = quats_with_normal(normals, g)
+    opacities = 0.6 + 0.39 * torch.rand(n, generator=g, dtype=torch.float64)
+    opacities[:3] = 1.0  # alpha clamps at 0.99
+    return replace(s, means=means, quats=quats, opacities=opacities)
 
 
-def mixed(seed: int = 0, n: int = 30, width: int = 14, height: int = 10) -> Scene:
+def mixed(seed: int = 0, n: int = 30, width: int = 14, height: int = 10) -> RasterInputs:
     """A general scene with a background colour and a few low-opacity surfels."""
     g = torch.Generator().manual_seed(seed)
     s = _base(g, n, width, height, focal=12.0, margin=2.0, channels=2)
     s.opacities[:4] = torch.tensor([0.002, 0.01, 0.03, 1.0], dtype=torch.float64)
-    s.background = torch.tensor([0.3, 0.7], dtype=torch.float64)
-    s.near = 0.5
-    s.far = 20.0
-    return s
+    return replace(s, background=torch.tensor([0.3, 0.7], dtype=torch.float64), near=0.5, far=20.0)
 
 
 def fronto_parallel(width: int = 15, height: int = 13, focal: float = 10.0, depth: float = 2.0,
-                    sigma: float = 0.4, opacity: float = 0.8, offset: tuple[float, float] = (0.3, -0.2)) -> Scene:
+                    sigma: float = 0.4, opacity: float = 0.8,
+                    offset: tuple[float, float] = (0.3, -0.2)) -> RasterInputs:
     """One surfel facing the camera (normal along -z); its footprint is known in closed form:
     alpha(x, y) = o exp(-|d|^2 / (2 (f s / z)^2)) where rho_3d <= rho_2d, d the pixel offset from
     the projected centre; its intersection depth is z everywhere."""
@@ -188,7 +151,7 @@ def fronto_parallel(width: int = 15, height: int = 13, focal: float = 10.0, dept
     cx, cy = (width - 1) / 2.0 + offset[0], (height - 1) / 2.0 + offset[1]
     mean = _unproject(torch.tensor([cx], dtype=torch.float64), torch.tensor([cy], dtype=torch.float64),
                       torch.tensor([depth], dtype=torch.float64), K)
-    return Scene(
+    return RasterInputs(
         means=mean, quats=torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64),
         scales=torch.tensor([[sigma, sigma]], dtype=torch.float64),
         opacities=torch.tensor([opacity], dtype=torch.float64),
@@ -196,7 +159,7 @@ def fronto_parallel(width: int = 15, height: int = 13, focal: float = 10.0, dept
     )
 
 
-FAMILIES: dict[str, Callable[..., Scene]] = {
+FAMILIES: dict[str, Callable[..., RasterInputs]] = {
     "overlapping": overlapping,
     "edge_on": edge_on,
     "near_plane": near_plane,
@@ -216,7 +179,7 @@ def output(out, key: str) -> Tensor:
     return out[key] if isinstance(out, dict) else getattr(out, key)
 
 
-def loss_weights(scene: Scene, seed: int = 0) -> dict[str, Tensor]:
+def loss_weights(scene: RasterInputs, seed: int = 0) -> dict[str, Tensor]:
     """Random per-pixel weights for every output, so one scalar loss exercises every backward
     path. The distortion weight is large (its values are tiny: NDC depths differ little)."""
     g = torch.Generator().manual_seed(1000 + seed)
@@ -236,7 +199,7 @@ def weighted_loss(out, weights: dict[str, Tensor]) -> Tensor:
     return total  # type: ignore[return-value]
 
 
-def contributing_pairs(scene: Scene, apply_near: bool = True) -> Tensor:
+def contributing_pairs(scene: RasterInputs, apply_near: bool = True) -> Tensor:
     """(M, H, W) bool: pair (surfel, pixel) has alpha >= 1/255 and depth >= near (the contract's
     definitions, written out per surfel in float64, independent of any backend). With
     ``apply_near=False`` the per-pair near-plane test is left out (the centre test stays)."""
@@ -246,8 +209,8 @@ def contributing_pairs(scene: Scene, apply_near: bool = True) -> Tensor:
     rot = _rotation(s.quats)
     ys, xs = torch.meshgrid(torch.arange(s.height, dtype=torch.float64),
                             torch.arange(s.width, dtype=torch.float64), indexing="ij")
-    out = torch.zeros(s.n, s.height, s.width, dtype=torch.bool)
-    for i in range(s.n):
+    out = torch.zeros(s.n_surfels, s.height, s.width, dtype=torch.bool)
+    for i in range(s.n_surfels):
         p = s.means[i]
         if not (s.near < float(p[2]) < s.far) or float(s.opacities[i]) <= 1 / 255:
             continue

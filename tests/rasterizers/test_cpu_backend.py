@@ -13,11 +13,13 @@ Tolerances (float32 compute vs float64 truth on the SAME float32-rounded inputs)
 from __future__ import annotations
 
 import os
+from dataclasses import replace
 
 import pytest
 import torch
 
 from moomins.errors import BackendUnavailableError
+from moomins.rasterizers import RasterInputs
 from moomins.rasterizers.cpu import build, cpu_available
 from tests.rasterizers import scenes
 from tests.rasterizers.dense_reference import dense_rasterize
@@ -32,12 +34,12 @@ GRAD_FLOOR = 1e-6
 
 
 def _rasterize_cpu(*args, **kwargs):
-    from moomins.rasterizers.cpu import rasterize
+    from moomins.rasterizers.cpu import rasterize_cpu
 
-    return rasterize(*args, **kwargs)
+    return rasterize_cpu(*args, **kwargs)
 
 
-def _leaves(scene: scenes.Scene, dtype: torch.dtype) -> dict[str, torch.Tensor]:
+def _leaves(scene: RasterInputs, dtype: torch.dtype) -> dict[str, torch.Tensor]:
     background = scene.background if scene.background is not None else torch.zeros(scene.features.shape[1])
     values = dict(means=scene.means, quats=scene.quats, scales=scene.scales, opacities=scene.opacities,
                   features=scene.features, background=background)
@@ -50,7 +52,7 @@ def _weights(ref: dict[str, torch.Tensor], seed: int) -> dict[str, torch.Tensor]
     return {n: torch.randn(ref[n].shape, generator=g, dtype=torch.float64) for n in OUTPUTS}
 
 
-def _run_cpu(scene: scenes.Scene, leaves: dict[str, torch.Tensor], weights: dict[str, torch.Tensor]):
+def _run_cpu(scene: RasterInputs, leaves: dict[str, torch.Tensor], weights: dict[str, torch.Tensor]):
     out = _rasterize_cpu(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
                          leaves["features"], scene.K.to(torch.float32), scene.width, scene.height,
                          background=leaves["background"], near=scene.near, far=scene.far)
@@ -59,9 +61,9 @@ def _run_cpu(scene: scenes.Scene, leaves: dict[str, torch.Tensor], weights: dict
     return out
 
 
-def _run_reference(scene: scenes.Scene, weights_seed: int):
+def _run_reference(scene: RasterInputs, weights_seed: int):
     leaves = _leaves(scene, torch.float64)
-    shift = torch.zeros(scene.n, 2, dtype=torch.float64, requires_grad=True)
+    shift = torch.zeros(scene.n_surfels, 2, dtype=torch.float64, requires_grad=True)
     ref = dense_rasterize(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
                           leaves["features"], scene.K.to(torch.float32).double(), scene.width, scene.height,
                           background=leaves["background"], near=scene.near, far=scene.far, means2d_shift=shift)
@@ -72,7 +74,7 @@ def _run_reference(scene: scenes.Scene, weights_seed: int):
     return ref, weights, grads
 
 
-def _check_against(scene: scenes.Scene, ref: dict, weights: dict, ref_grads: dict) -> None:
+def _check_against(scene: RasterInputs, ref: dict, weights: dict, ref_grads: dict) -> None:
     leaves = _leaves(scene, torch.float32)
     out = _run_cpu(scene, leaves, weights)
     for name in OUTPUTS:
@@ -121,11 +123,10 @@ def test_matches_dense_reference_larger(builder) -> None:
     _check_against(scene, ref, weights, ref_grads)
 
 
-def _with_channels(scene: scenes.Scene, channels: int) -> scenes.Scene:
+def _with_channels(scene: RasterInputs, channels: int) -> RasterInputs:
     g = torch.Generator().manual_seed(channels)
-    scene.features = torch.rand(scene.n, channels, generator=g, dtype=torch.float64)
-    scene.background = torch.rand(channels, generator=g, dtype=torch.float64)
-    return scene
+    features = torch.rand(scene.n_surfels, channels, generator=g, dtype=torch.float64)
+    return replace(scene, features=features, background=torch.rand(channels, generator=g, dtype=torch.float64))
 
 
 @pytest.mark.parametrize("family", sorted(scenes.FAMILIES))
@@ -168,7 +169,7 @@ def _third_column(quats: torch.Tensor) -> torch.Tensor:
     return torch.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], -1)
 
 
-def _outputs_and_grads(scene: scenes.Scene) -> list[torch.Tensor]:
+def _outputs_and_grads(scene: RasterInputs) -> list[torch.Tensor]:
     leaves = _leaves(scene, torch.float32)
     out = _rasterize_cpu(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
                          leaves["features"], scene.K.to(torch.float32), scene.width, scene.height,
@@ -201,8 +202,8 @@ def test_projection_matches_shared_torch_projection() -> None:
     from moomins.rasterizers.projection import project_surfels
 
     scene = scenes.mixed(seed=12, n=200, width=50, height=40).to(torch.float32)
-    M = scene.n
-    plan = create_plan(*scene.args(), scene.features.new_zeros(scene.features.shape[1]), scene.near, scene.far)
+    M = scene.n_surfels
+    plan = create_plan(replace(scene, background=scene.features.new_zeros(scene.features.shape[1])))
     s64 = scene.to(torch.float64)
     proj = project_surfels(s64.means, s64.quats, s64.scales, s64.opacities, s64.K, scene.width, scene.height,
                            scene.near, scene.far)
@@ -224,7 +225,7 @@ def test_projection_matches_shared_torch_projection() -> None:
 
 def test_dtype_is_kept_and_nothing_visible_gives_background() -> None:
     scene = scenes.mixed(seed=1)
-    scene.means = scene.means * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)  # all behind the camera
+    scene = replace(scene, means=scene.means * torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64))  # all behind
     leaves = _leaves(scene, torch.float64)
     out = _rasterize_cpu(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"],
                          leaves["features"], scene.K, scene.width, scene.height,

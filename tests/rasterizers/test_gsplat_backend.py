@@ -3,6 +3,8 @@ stand-in for gsplat on CPU), and parity with the torch backend where CUDA and gs
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
 
@@ -10,7 +12,7 @@ from moomins.errors import BackendUnavailableError
 from moomins.rasterizers import get_rasterizer
 from moomins.rasterizers.base import ndc_from_pixels
 from moomins.rasterizers.gsplat_backend import _rasterize, gsplat_unavailable_reason, rasterize_gsplat
-from moomins.rasterizers.torch_backend import rasterize_torch
+from moomins.rasterizers.torch.backend import rasterize_torch
 from tests.rasterizers import scenes
 from tests.rasterizers.scenes import rel_err
 
@@ -57,13 +59,13 @@ class _FakeGsplat:
 def test_mapping_onto_the_contract_with_a_stand_in_for_gsplat() -> None:
     scene = scenes.mixed(0).to(torch.float32)
     fake = _FakeGsplat()
-    out = _rasterize(fake, *scene.args(), scene.background, scene.near, scene.far)
+    out = _rasterize(fake, scene)
     means, quats, scales, opac, colors, viewmats, ks, width, height = fake.args
     # K is shifted by +0.5 px inside the backend only.
     assert torch.allclose(ks[0, :2, 2], scene.K[:2, 2] + 0.5)
     assert torch.equal(ks[0, :2, :2], scene.K[:2, :2])
-    assert scales.shape == (scene.n, 3) and torch.equal(scales[:, :2], scene.scales)
-    assert colors.shape == (1, scene.n, scene.features.shape[1])
+    assert scales.shape == (scene.n_surfels, 3) and torch.equal(scales[:, :2], scene.scales)
+    assert colors.shape == (1, scene.n_surfels, scene.features.shape[1])
     assert torch.equal(viewmats[0], torch.eye(4))
     assert fake.kwargs["render_mode"] == "RGB+ED" and fake.kwargs["distloss"] is True
     assert torch.equal(fake.kwargs["backgrounds"][0], scene.background)
@@ -74,10 +76,10 @@ def test_mapping_onto_the_contract_with_a_stand_in_for_gsplat() -> None:
     assert float(out.depth.detach().max()) == 7.0 and out.depth.shape == (scene.height, scene.width, 1)
     assert float(out.alpha.max()) == 0.5 and float(out.distortion.max()) == 0.125
     assert float(out.median_depth.max()) == 3.0 and out.normal.shape == (scene.height, scene.width, 3)
-    assert out.visible.tolist() == [True] + [False] * (scene.n - 1)
+    assert out.visible.tolist() == [True] + [False] * (scene.n_surfels - 1)
     # Centres come back in moomins' convention; means2d is their NDC.
     centres = (scene.means @ scene.K.T)[:, :2] / scene.means[:, 2:3]
-    assert torch.allclose(out.meta["centers"], centres, atol=1e-4)
+    assert torch.allclose(out.meta.centers, centres, atol=1e-4)
     assert torch.allclose(out.means2d, ndc_from_pixels(centres, scene.width, scene.height), atol=1e-5)
     # means2d.grad is gsplat's pixel-space densification gradient times (W/2, H/2).
     out.features.sum().backward()
@@ -85,7 +87,7 @@ def test_mapping_onto_the_contract_with_a_stand_in_for_gsplat() -> None:
     expected = pixel_grad * torch.tensor([scene.width / 2, scene.height / 2])
     assert out.means2d.grad is not None and torch.allclose(out.means2d.grad, expected)
     assert float(pixel_grad.abs().sum()) > 0
-    assert out.meta["backend"] == "gsplat" and out.meta["n_pairs"] == scene.n * 256
+    assert out.meta.backend == "gsplat" and out.meta.n_pairs == scene.n_surfels * 256
 
 
 @pytest.mark.skipif(GSPLAT_WHY is not None, reason=f"gsplat parity needs CUDA and gsplat: {GSPLAT_WHY}")
@@ -94,8 +96,8 @@ def test_parity_with_torch_backend_on_cuda() -> None:
     the near plane and below gsplat's 0.999 / 2DGS's 0.99 alpha clamps. gsplat's 3-sigma footprint
     cut drops pairs with alpha < o exp(-4.5) that the contract keeps, so the bound is loose."""
     scene = scenes.overlapping(0)
-    scene.opacities = scene.opacities.clamp_max(0.9)
-    scene.quats = scenes.quats_with_normal(-scene.means, torch.Generator().manual_seed(0))
+    scene = replace(scene, opacities=scene.opacities.clamp_max(0.9),
+                    quats=scenes.quats_with_normal(-scene.means, torch.Generator().manual_seed(0)))
     cuda = scene.to(torch.float32, "cuda")
     ours = rasterize_torch(*cuda.args(), **cuda.kwargs())
     theirs = rasterize_gsplat(*cuda.args(), **cuda.kwargs())
@@ -105,4 +107,4 @@ def test_parity_with_torch_backend_on_cuda() -> None:
         assert float((a - b).abs().mean()) < 2e-3, key
     strong = ours.visible.cpu() & (scene.opacities > 0.3)
     assert bool(theirs.visible.cpu()[strong].all())
-    assert rel_err(theirs.meta["centers"].cpu(), ours.meta["centers"].cpu()) < 1e-5
+    assert rel_err(theirs.meta.centers.cpu(), ours.meta.centers.cpu()) < 1e-5

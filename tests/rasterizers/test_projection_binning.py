@@ -5,9 +5,11 @@ from __future__ import annotations
 import pytest
 import torch
 
+from moomins.geometry import quaternion_to_matrix
+from moomins.rasterizers import RasterInputs
 from moomins.rasterizers.base import ndc_from_pixels
 from moomins.rasterizers.projection import project_surfels
-from moomins.rasterizers.torch_binning import bin_surfels, repeat_index
+from moomins.rasterizers.torch.binning import bin_surfels, repeat_index
 from tests.rasterizers import scenes
 from tests.rasterizers.dense_reference import _rotation
 from tests.rasterizers.scenes import contributing_pairs
@@ -15,7 +17,7 @@ from tests.rasterizers.scenes import contributing_pairs
 FAMILIES = sorted(scenes.FAMILIES)
 
 
-def _project(scene: scenes.Scene):
+def _project(scene: RasterInputs):
     return project_surfels(scene.means, scene.quats, scene.scales, scene.opacities, scene.K,
                            scene.width, scene.height, scene.near, scene.far)
 
@@ -26,7 +28,7 @@ def test_footprint_boxes_and_visibility_cover_every_contributing_pair(family: st
     proj = _project(scene)
     pairs = contributing_pairs(scene)
     assert bool(pairs.any())
-    for i in range(scene.n):
+    for i in range(scene.n_surfels):
         if not bool(pairs[i].any()):
             continue
         assert bool(proj.visible[i]), i
@@ -84,9 +86,9 @@ def test_projection_conventions() -> None:
     m = scene.K @ torch.stack([scene.scales[:, :1] * rot[:, :, 0], scene.scales[:, 1:] * rot[:, :, 1], scene.means], -1)
     assert torch.allclose(proj.ray_transforms, m, atol=1e-12)
     # Normals are unit, the third rotation column up to sign, and face the camera.
-    assert torch.allclose(proj.normals.norm(dim=-1), torch.ones(scene.n, dtype=torch.float64))
+    assert torch.allclose(proj.normals.norm(dim=-1), torch.ones(scene.n_surfels, dtype=torch.float64))
     assert bool(((proj.normals * scene.means).sum(-1) <= 0).all())
-    assert torch.allclose((proj.normals * rot[:, :, 2]).sum(-1).abs(), torch.ones(scene.n, dtype=torch.float64))
+    assert torch.allclose((proj.normals * rot[:, :, 2]).sum(-1).abs(), torch.ones(scene.n_surfels, dtype=torch.float64))
     # Order: ascending centre depth, ties by lower index.
     tied = scene.means.clone()
     tied[3, 2] = tied[7, 2]
@@ -94,3 +96,23 @@ def test_projection_conventions() -> None:
                             scene.width, scene.height, scene.near, scene.far).order.tolist()
     assert order.index(3) < order.index(7)
     assert [float(tied[i, 2]) for i in order] == sorted(float(z) for z in tied[:, 2])
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_projection_rotates_with_the_geometry_module_to_the_last_bit(dtype: torch.dtype) -> None:
+    """The projection has no rotation formula of its own: its tangent axes and normals are
+    ``moomins.geometry.quaternion_to_matrix``'s columns exactly, for quaternions of any norm."""
+    g = torch.Generator().manual_seed(4)
+    n = 400
+    quats = torch.randn(n, 4, generator=g, dtype=dtype)
+    quats = quats * torch.logspace(-3, 2, n, dtype=dtype)[:, None]  # norms over five decades
+    means = torch.randn(n, 3, generator=g, dtype=dtype) * torch.tensor([1.0, 1.0, 0.2], dtype=dtype)
+    means[:, 2] += 4.0
+    scales = 0.05 + 0.1 * torch.rand(n, 2, generator=g, dtype=dtype)
+    opacities = torch.full((n,), 0.5, dtype=dtype)
+    K = scenes.intrinsics(40, 30, 30.0).to(dtype)
+    proj = project_surfels(means, quats, scales, opacities, K, 40, 30, 0.1, 100.0)
+    rot = quaternion_to_matrix(quats)
+    assert torch.equal(proj.ray_transforms[..., 0], (scales[:, :1] * rot[..., 0]) @ K.T)
+    assert torch.equal(proj.ray_transforms[..., 1], (scales[:, 1:2] * rot[..., 1]) @ K.T)
+    assert torch.equal(proj.normals.abs(), rot[..., 2].abs())

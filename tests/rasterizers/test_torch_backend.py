@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
 
-from moomins.rasterizers import get_rasterizer
+from moomins.rasterizers import RasterInputs, get_rasterizer
 from moomins.rasterizers.base import ndc_from_pixels
-from moomins.rasterizers.torch_backend import rasterize_torch
+from moomins.rasterizers.torch.backend import rasterize_torch
 from tests.rasterizers import scenes
 from tests.rasterizers.dense_reference import dense_rasterize
 from tests.rasterizers.scenes import OUTPUT_KEYS, loss_weights, output, rel_err, weighted_loss
@@ -18,12 +19,11 @@ FAMILIES = sorted(scenes.FAMILIES)
 TOL = 1e-5
 
 
-def _leaves(scene: scenes.Scene) -> dict[str, torch.Tensor]:
+def _leaves(scene: RasterInputs) -> tuple[RasterInputs, dict[str, torch.Tensor]]:
+    """The scene with its differentiable inputs replaced by fresh leaves, and those leaves."""
     names = ["means", "quats", "scales", "opacities", "features"] + (["background"] if scene.background is not None else [])
     leaves = {name: getattr(scene, name).clone().requires_grad_(True) for name in names}
-    for name, value in leaves.items():
-        setattr(scene, name, value)
-    return leaves
+    return replace(scene, **leaves), leaves
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -59,9 +59,9 @@ def test_families_reach_their_hard_cases() -> None:
 def test_low_pass_term_wins_for_edge_on_surfels() -> None:
     """Edge-on surfels render (through rho_2d) with centre depth, and match the reference."""
     scene = scenes.edge_on(0)
-    scene.means = scene.means[:2].clone()  # the two exactly edge-on ones (det M = 0)
-    for name in ("quats", "scales", "opacities", "features"):
-        setattr(scene, name, getattr(scene, name)[:2].clone())
+    # the two exactly edge-on ones (det M = 0)
+    scene = replace(scene, **{name: getattr(scene, name)[:2].clone()
+                              for name in ("means", "quats", "scales", "opacities", "features")})
     out = rasterize_torch(*scene.args(), **scene.kwargs())
     ref = dense_rasterize(*scene.args(), **scene.kwargs())
     assert float(out.alpha.detach().max()) > 0.05
@@ -78,10 +78,10 @@ def test_low_pass_term_wins_for_edge_on_surfels() -> None:
 def test_gradients_match_dense_reference(family: str) -> None:
     scene = scenes.FAMILIES[family](3)
     weights = loss_weights(scene)
-    leaves = _leaves(scene)
+    scene, leaves = _leaves(scene)
     out = rasterize_torch(*scene.args(), **scene.kwargs())
     grads = torch.autograd.grad(weighted_loss(out, weights), list(leaves.values()) + [out.means2d])
-    shift = torch.zeros(scene.n, 2, dtype=torch.float64, requires_grad=True)
+    shift = torch.zeros(scene.n_surfels, 2, dtype=torch.float64, requires_grad=True)
     ref = dense_rasterize(*scene.args(), **scene.kwargs(), means2d_shift=shift)
     ref_grads = torch.autograd.grad(weighted_loss(ref, weights), list(leaves.values()) + [shift])
     for name, g, r in zip(list(leaves) + ["means2d"], grads, ref_grads):
@@ -94,10 +94,10 @@ def test_gradient_of_each_output_alone(key: str) -> None:
     """One output in the loss at a time (the backward skips terms whose gradient is zero)."""
     scene = scenes.mixed(4)
     weights = {key: loss_weights(scene)[key]}
-    leaves = _leaves(scene)
+    scene, leaves = _leaves(scene)
     out = rasterize_torch(*scene.args(), **scene.kwargs())
     grads = torch.autograd.grad(weighted_loss(out, weights), list(leaves.values()) + [out.means2d])
-    shift = torch.zeros(scene.n, 2, dtype=torch.float64, requires_grad=True)
+    shift = torch.zeros(scene.n_surfels, 2, dtype=torch.float64, requires_grad=True)
     ref = dense_rasterize(*scene.args(), **scene.kwargs(), means2d_shift=shift)
     ref_grads = torch.autograd.grad(weighted_loss(ref, weights), list(leaves.values()) + [shift],
                                     allow_unused=True)
@@ -115,23 +115,22 @@ def test_gradients_match_finite_differences(family: str) -> None:
     """Central differences in float64 along a random direction per input."""
     scene = scenes.FAMILIES[family](5)
     weights = loss_weights(scene, 1)
-    leaves = _leaves(scene)
+    scene, leaves = _leaves(scene)
     out = rasterize_torch(*scene.args(), **scene.kwargs())
     grads = torch.autograd.grad(weighted_loss(out, weights), list(leaves.values()))
     g = torch.Generator().manual_seed(7)
     eps = 1e-6
     for (name, leaf), grad in zip(leaves.items(), grads):
         direction = torch.randn(leaf.shape, generator=g, dtype=torch.float64)
-        if family == "edge_on" and leaf.shape[0] == scene.n:
+        if family == "edge_on" and leaf.shape[0] == scene.n_surfels:
             # Its two exactly edge-on surfels sit on a true discontinuity: moving them flips the
             # side they face (n . p changes sign), hence their normal. Keep them fixed.
             direction[:2] = 0.0
         values = []
         for sign in (1.0, -1.0):
             with torch.no_grad():
-                setattr(scene, name, leaf + sign * eps * direction)
-                values.append(float(weighted_loss(rasterize_torch(*scene.args(), **scene.kwargs()), weights)))
-        setattr(scene, name, leaf)
+                moved = replace(scene, **{name: leaf + sign * eps * direction})
+                values.append(float(weighted_loss(rasterize_torch(*moved.args(), **moved.kwargs()), weights)))
         fd = (values[0] - values[1]) / (2 * eps)
         analytic = float((grad * direction).sum())
         assert abs(fd - analytic) <= 1e-5 * max(1.0, abs(analytic)), (family, name, fd, analytic)
@@ -145,13 +144,13 @@ def test_means2d_grad_is_gradient_wrt_projected_centres() -> None:
     out = rasterize_torch(*scene.args(), **scene.kwargs())
     weighted_loss(out, weights).backward()
     grad = out.means2d.grad
-    assert grad is not None and grad.shape == (scene.n, 2)
+    assert grad is not None and grad.shape == (scene.n_surfels, 2)
     centres = (scene.means @ scene.K.T)[:, :2] / scene.means[:, 2:3]
     assert rel_err(out.means2d, ndc_from_pixels(centres, scene.width, scene.height)) < 1e-12
     eps = 1e-6
     for i in torch.argsort(grad.abs().amax(1), descending=True)[:4].tolist():
         for axis in range(2):
-            shift = torch.zeros(scene.n, 2, dtype=torch.float64)
+            shift = torch.zeros(scene.n_surfels, 2, dtype=torch.float64)
             shift[i, axis] = eps
             plus = float(weighted_loss(dense_rasterize(*scene.args(), **scene.kwargs(), means2d_shift=shift), weights))
             minus = float(weighted_loss(dense_rasterize(*scene.args(), **scene.kwargs(), means2d_shift=-shift), weights))
@@ -203,7 +202,7 @@ def test_transmittance_stop_closed_form() -> None:
     means = base.means.repeat(n, 1) / base.means[0, 2] * depths[:, None]
     feats = torch.eye(n, dtype=torch.float64)
     scales = base.scales.repeat(n, 1) * (depths / depths[0])[:, None]  # same pixel footprint
-    scene = scenes.Scene(means, base.quats.repeat(n, 1), scales, base.opacities.repeat(n), feats,
+    scene = RasterInputs(means, base.quats.repeat(n, 1), scales, base.opacities.repeat(n), feats,
                          base.K, base.width, base.height)
     out = rasterize_torch(*scene.args(), **scene.kwargs())
     c = 4  # the centre pixel, where every alpha is exactly 0.95
@@ -226,7 +225,7 @@ def test_tiling_and_memory_budget_do_not_change_results(knobs: dict) -> None:
     """Chunks, blocks, tile sizes and worker threads are bookkeeping: results stay the same."""
     scene = scenes.mixed(2)
     weights = loss_weights(scene)
-    leaves = _leaves(scene)
+    scene, leaves = _leaves(scene)
     results = []
     for kw in ({}, knobs):
         out = rasterize_torch(*scene.args(), **scene.kwargs(), **kw)
@@ -248,21 +247,22 @@ def test_float32_inputs_match_reference_closely() -> None:
 
 def test_empty_and_invisible_scenes_give_background() -> None:
     scene = scenes.mixed(0)
-    scene.means = scene.means.clone()
-    scene.means[:, 2] = -1.0  # everything behind the camera
+    means = scene.means.clone()
+    means[:, 2] = -1.0  # everything behind the camera
+    scene = replace(scene, means=means)
     out = rasterize_torch(*scene.args(), **scene.kwargs())
     assert not bool(out.visible.any())
     assert torch.equal(out.alpha, torch.zeros_like(out.alpha))
     assert torch.allclose(out.features, scene.background.expand_as(out.features))
-    assert out.meta["n_pairs"] == 0
+    assert out.meta.n_pairs == 0
 
 
 def test_contract_metadata_and_registry() -> None:
     scene = scenes.mixed(1)
     out = get_rasterizer("torch")(*scene.args(), **scene.kwargs())
-    assert out.meta["backend"] == "torch"
-    assert out.meta["centers"].shape == (scene.n, 2) and out.meta["depths"].shape == (scene.n,)
-    assert out.meta["n_pairs"] > 0
+    assert out.meta.backend == "torch"
+    assert out.meta.centers.shape == (scene.n_surfels, 2) and out.meta.depths.shape == (scene.n_surfels,)
+    assert out.meta.n_pairs > 0
     assert out.means2d.requires_grad and out.visible.dtype == torch.bool
     single = scene.features[:, :1].contiguous()
     one = rasterize_torch(scene.means, scene.quats, scene.scales, scene.opacities, single, scene.K,
@@ -283,8 +283,8 @@ def test_same_code_runs_on_cuda() -> None:
 def test_working_memory_is_set_by_the_budget_not_the_image(monkeypatch: pytest.MonkeyPatch) -> None:
     """The per-pair buffers (the workspaces) stay within memory_budget_mb at any image size;
     a bigger image only means more chunks."""
-    from moomins.rasterizers import torch_pairs
-    from moomins.rasterizers.torch_parallel import clear_cached
+    from moomins.rasterizers.torch import pairs as torch_pairs
+    from moomins.rasterizers.torch.parallel import clear_cached
 
     clear_cached()  # workspaces kept from earlier calls hold their (larger) budgets
     peaks: list[int] = []
@@ -301,8 +301,7 @@ def test_working_memory_is_set_by_the_budget_not_the_image(monkeypatch: pytest.M
     budget_mb = 0.05  # below one 16-entry block of a 4x4 tile in float64 per worker: L shrinks
     for size in (24, 96):
         scene = scenes.mixed(3, n=60, width=size, height=size)
-        scene.scales = scene.scales * size / 14
-        leaves = _leaves(scene)
+        scene, leaves = _leaves(replace(scene, scales=scene.scales * size / 14))
         out = rasterize_torch(*scene.args(), **scene.kwargs(), memory_budget_mb=budget_mb)
         assert max(peaks) <= budget_mb * 2**20, size
         peaks.clear()
@@ -310,21 +309,21 @@ def test_working_memory_is_set_by_the_budget_not_the_image(monkeypatch: pytest.M
         torch.autograd.grad(weighted_loss(out, loss_weights(scene)), list(leaves.values()))
         assert max(peaks) <= budget_mb * 2**20, size
         if size == 96:
-            assert out.meta["n_pairs"] * 8 * 20 > 20 * budget_mb * 2**20  # they would not have fit
+            assert out.meta.n_pairs * 8 * 20 > 20 * budget_mb * 2**20  # they would not have fit
         peaks.clear()
         live.clear()
     clear_cached()
 
 
 def test_thread_count_is_restored_after_forward_and_backward() -> None:
-    """The backend runs its own ops with one intra-op thread (see torch_parallel) and must hand
+    """The backend runs its own ops with one intra-op thread (see rasterizers/torch/parallel.py) and must hand
     the caller's setting back: after forward, after backward of two renders in one loss, and
     after a backward that asks only for means2d."""
     before = torch.get_num_threads()
     try:
         torch.set_num_threads(2)
         scene = scenes.mixed(0)
-        leaves = _leaves(scene)
+        scene, leaves = _leaves(scene)
         a = rasterize_torch(*scene.args(), **scene.kwargs())
         b = rasterize_torch(*scene.args(), **scene.kwargs())
         assert torch.get_num_threads() == 2

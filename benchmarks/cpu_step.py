@@ -20,6 +20,7 @@ import os
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -29,12 +30,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from scenes import fibonacci_sphere  # noqa: E402
 
-from moomins.geometry import matrix_to_quaternion  # noqa: E402
+from moomins.geometry import matrix_to_quaternion, quaternion_to_matrix  # noqa: E402
+from moomins.rasterizers import RasterInputs  # noqa: E402
 from moomins.registry import RASTERIZERS  # noqa: E402
 
 
 def multi_instance_scene(instances: int, surfels: int, width: int, height: int, channels: int = 3,
-                         seed: int = 0) -> dict:
+                         seed: int = 0) -> RasterInputs:
     """J copies of one spherical surfel object at random rotations on a grid in front of the camera."""
     gen = torch.Generator().manual_seed(seed)
     # Canonical object: N surfels on a unit sphere (Fibonacci lattice), tangent to it, sized to cover it.
@@ -61,12 +63,7 @@ def multi_instance_scene(instances: int, surfels: int, width: int, height: int, 
         r, c = divmod(j, cols)
         cx = ((c + 0.5) / cols - 0.5) * width / focal * depth
         cy = ((r + 0.5) / rows - 0.5) * height / focal * depth
-        q = torch.randn(4, generator=gen, dtype=torch.float64)
-        q = q / q.norm()
-        w, x, y, z = q
-        R = torch.tensor([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                          [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                          [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]], dtype=torch.float64)
+        R = quaternion_to_matrix(torch.randn(4, generator=gen, dtype=torch.float64))
         t = torch.tensor([cx, cy, depth + 0.3 * radius * float(torch.randn(1, generator=gen))], dtype=torch.float64)
         means.append(normal * radius @ R.T + t)
         rots.append(R @ rot_obj)
@@ -75,30 +72,31 @@ def multi_instance_scene(instances: int, surfels: int, width: int, height: int, 
     quats = matrix_to_quaternion(rots)
     K = torch.tensor([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1]], dtype=torch.float64)
     f32 = torch.float32
-    return dict(means=means.to(f32), quats=quats.to(f32), scales=scale.repeat(instances, 1).to(f32),
-                opacities=opac.repeat(instances).to(f32), features=feats.repeat(instances, 1).to(f32),
-                K=K.to(f32), width=width, height=height, background=torch.rand(channels, generator=gen).to(f32),
-                near=0.05 * depth, far=100.0 * depth)
+    return RasterInputs(means=means.to(f32), quats=quats.to(f32), scales=scale.repeat(instances, 1).to(f32),
+                        opacities=opac.repeat(instances).to(f32), features=feats.repeat(instances, 1).to(f32),
+                        K=K.to(f32), width=width, height=height,
+                        background=torch.rand(channels, generator=gen).to(f32),
+                        near=0.05 * depth, far=100.0 * depth)
 
 
-def time_step(rasterize, scene: dict, repeats: int) -> tuple[float, float, int]:
+def time_step(rasterize, scene: RasterInputs, repeats: int) -> tuple[float, float, int]:
     """Median wall seconds and CPU seconds of forward + backward (loss = sum of every output), and
     n_pairs. The first call (compilation, warm-up) is not timed."""
-    leaves = {k: scene[k].clone().requires_grad_(True) for k in ("means", "quats", "scales", "opacities", "features")}
+    leaves = {k: getattr(scene, k).clone().requires_grad_(True)
+              for k in ("means", "quats", "scales", "opacities", "features")}
+    scene = replace(scene, **leaves)
     samples, cpu, pairs = [], [], 0
     for _ in range(repeats + 1):
         for t in leaves.values():
             t.grad = None
         start, cpu_start = time.perf_counter(), time.process_time()
-        out = rasterize(leaves["means"], leaves["quats"], leaves["scales"], leaves["opacities"], leaves["features"],
-                        scene["K"], scene["width"], scene["height"], background=scene["background"],
-                        near=scene["near"], far=scene["far"])
+        out = scene.render(rasterize)
         loss = (out.features.sum() + out.alpha.sum() + out.normal.sum() + out.depth.sum()
                 + out.median_depth.sum() + out.distortion.sum())
         loss.backward()
         samples.append(time.perf_counter() - start)
         cpu.append(time.process_time() - cpu_start)
-        pairs = int(out.meta.get("n_pairs", 0))
+        pairs = out.meta.n_pairs
     return statistics.median(samples[1:]), statistics.median(cpu[1:]), pairs
 
 

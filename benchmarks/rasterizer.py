@@ -8,7 +8,7 @@ of 36-70 px in the image, scale ~ nearest-neighbour spacing, instances on a grid
 gets the same scene and the same loss (a fixed random weighting of every output, passed as the
 outputs' gradients so no loss op is timed), warm-up once, then ``--repeats`` timed runs; the
 table shows medians. "pairs" is what the backend reports as
-evaluated (``meta["n_pairs"]``; for the dense baseline H W M); "cpu ms" is the process CPU time
+evaluated (``meta.n_pairs``; for the dense baseline H W M); "cpu ms" is the process CPU time
 of forward + backward (all threads; on a shared machine it moves less than wall time). The dense baseline runs on a slice
 of ``--dense-pixels`` pixels and is scaled linearly to the image (its cost is the same for every
 pixel). Peak memory is the rise of the process's peak RSS over the run (CPU; reset through
@@ -25,6 +25,7 @@ import re
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable, Optional
 
@@ -37,6 +38,7 @@ from dense_baseline import dense_slice  # noqa: E402
 from scenes import BenchScene, instance_scene  # noqa: E402
 
 from moomins.errors import MoominsError  # noqa: E402
+from moomins.rasterizers import RasterInputs  # noqa: E402
 from moomins.registry import RASTERIZERS  # noqa: E402
 
 OUTPUTS = ("features", "alpha", "normal", "depth", "median_depth", "distortion")
@@ -105,21 +107,19 @@ class PeakMemory:
             self.peak = (peak * 1024 - self.base) if peak is not None else float("nan")
 
 
-def _weights(scene: BenchScene, seed: int = 0) -> dict[str, torch.Tensor]:
+def _weights(inputs: RasterInputs, seed: int = 0) -> dict[str, torch.Tensor]:
     g = torch.Generator().manual_seed(seed)
-    widths = {"features": scene.features.shape[1], "normal": 3}
-    w = {k: torch.randn(scene.height, scene.width, widths.get(k, 1), generator=g) for k in OUTPUTS}
+    widths = {"features": inputs.features.shape[1], "normal": 3}
+    w = {k: torch.randn(inputs.height, inputs.width, widths.get(k, 1), generator=g) for k in OUTPUTS}
     w["distortion"] = w["distortion"] * 1e3
-    return {k: v.to(scene.means.device, scene.means.dtype) for k, v in w.items()}
+    return {k: v.to(inputs.means.device, inputs.means.dtype) for k, v in w.items()}
 
 
-def _leaves(scene: BenchScene) -> list[torch.Tensor]:
-    out = []
-    for name in ("means", "quats", "scales", "opacities", "features"):
-        leaf = getattr(scene, name).detach().clone().requires_grad_(True)
-        setattr(scene, name, leaf)
-        out.append(leaf)
-    return out
+def _leaves(inputs: RasterInputs) -> tuple[RasterInputs, list[torch.Tensor]]:
+    """The inputs with fresh leaves for the differentiable tensors, and those leaves."""
+    names = ("means", "quats", "scales", "opacities", "features")
+    leaves = {name: getattr(inputs, name).detach().clone().requires_grad_(True) for name in names}
+    return replace(inputs, **leaves), list(leaves.values())
 
 
 def _sync(device: str) -> None:
@@ -128,8 +128,8 @@ def _sync(device: str) -> None:
 
 
 def time_backend(fn: Callable, scene: BenchScene, repeats: int, device: str) -> dict[str, float]:
-    weights = _weights(scene)
-    leaves = _leaves(scene)
+    weights = _weights(scene.inputs)
+    inputs, leaves = _leaves(scene.inputs)
 
     def step() -> tuple[float, float, float, float, float]:
         for leaf in leaves:
@@ -137,7 +137,7 @@ def time_backend(fn: Callable, scene: BenchScene, repeats: int, device: str) -> 
         _sync(device)
         c0 = time.process_time()
         t0 = time.perf_counter()
-        out = fn(*scene.args(), **scene.kwargs())
+        out = inputs.render(fn)
         _sync(device)
         t1 = time.perf_counter()
         # The loss sum_k <output_k, weight_k> without its own ops: the weights are the
@@ -145,7 +145,7 @@ def time_backend(fn: Callable, scene: BenchScene, repeats: int, device: str) -> 
         torch.autograd.backward([getattr(out, k) for k in weights], list(weights.values()))
         _sync(device)
         t2 = time.perf_counter()
-        return t1 - t0, t2 - t1, t2 - t0, time.process_time() - c0, float(out.meta.get("n_pairs", float("nan")))
+        return t1 - t0, t2 - t1, t2 - t0, time.process_time() - c0, float(out.meta.n_pairs)
 
     step()  # warm-up (allocator, caches, compiled code)
     runs = []
@@ -161,13 +161,13 @@ def time_backend(fn: Callable, scene: BenchScene, repeats: int, device: str) -> 
 
 def time_dense(scene: BenchScene, repeats: int, device: str, slice_pixels: int,
                threads: Optional[int] = None) -> dict[str, float]:
-    weights = _weights(scene)
-    flat = {k: w.reshape(scene.width * scene.height, -1) for k, w in weights.items()}
-    leaves = _leaves(scene)
-    n_px = scene.width * scene.height
+    weights = _weights(scene.inputs)
+    inputs, leaves = _leaves(scene.inputs)
+    flat = {k: w.reshape(inputs.width * inputs.height, -1) for k, w in weights.items()}
+    n_px = inputs.width * inputs.height
     # A spread-out slice (every k-th pixel) so it sees objects and background alike.
     step = max(1, n_px // slice_pixels)
-    pixels = torch.arange(0, n_px, step, device=scene.means.device)[:slice_pixels]
+    pixels = torch.arange(0, n_px, step, device=inputs.means.device)[:slice_pixels]
     scale = n_px / pixels.shape[0]
 
     def loss_of(out: dict[str, torch.Tensor], ids: torch.Tensor) -> tuple[list, list]:
@@ -182,7 +182,7 @@ def time_dense(scene: BenchScene, repeats: int, device: str, slice_pixels: int,
         for leaf in leaves:
             leaf.grad = None
         c0 = time.process_time()
-        r = dense_slice(*scene.args(), scene.background, scene.near, scene.far, pixels, loss_of)
+        r = dense_slice(*inputs.args(), inputs.background, inputs.near, inputs.far, pixels, loss_of)
         return r, time.process_time() - c0
 
     step()  # warm-up
@@ -211,7 +211,7 @@ def runnable_backends(device: str) -> dict[str, Callable]:
     for name in RASTERIZERS.names():
         fn = RASTERIZERS.get(name)
         try:
-            fn(*tiny.args(), **tiny.kwargs())
+            tiny.inputs.render(fn)
         except (MoominsError, RuntimeError, ImportError) as error:
             print(f"# skipping backend {name!r}: {str(error).splitlines()[0][:150]}")
             continue

@@ -4,51 +4,37 @@ The canonical object is a sphere of radius 1 covered by N surfels tangent to it 
 lattice), each with scale ~ the mean nearest-neighbour spacing, as the surfels of a reconstructed
 object are. Instances sit on a grid over the image (no overlap), each at its own random rotation,
 at the depth that makes the sphere ``diameter_px`` pixels wide (default: as large as the grid cell
-allows, at most 70 px). Everything is in the camera frame, ready for ``rasterize(...)``.
+allows, at most 70 px). Everything is in the camera frame: ``scene.inputs`` is the
+:class:`~moomins.rasterizers.RasterInputs` of one ``rasterize(...)`` call.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Optional
 
 import torch
 from torch import Tensor
 
 from moomins.geometry import matrix_to_quaternion
+from moomins.rasterizers import RasterInputs
 
 
-@dataclass
+@dataclass(frozen=True)
 class BenchScene:
-    means: Tensor
-    quats: Tensor
-    scales: Tensor
-    opacities: Tensor
-    features: Tensor
-    K: Tensor
-    width: int
-    height: int
+    """A benchmark scene: the rasterizer's inputs and how the scene was made (for the tables)."""
+
+    inputs: RasterInputs
     n_instances: int
     n_surfels: int
     diameter_px: float
-    background: Optional[Tensor] = None
-    near: float = 0.01
-    far: float = 1e10
-
-    def args(self) -> tuple:
-        return (self.means, self.quats, self.scales, self.opacities, self.features, self.K,
-                self.width, self.height)
-
-    def kwargs(self) -> dict:
-        return {"background": self.background, "near": self.near, "far": self.far}
 
     def label(self) -> str:
-        return f"{self.n_instances}x{self.n_surfels} @ {self.width}x{self.height}"
+        return f"{self.n_instances}x{self.n_surfels} @ {self.inputs.width}x{self.inputs.height}"
 
     def to(self, device: str) -> "BenchScene":
-        fields = {k: (v.to(device) if isinstance(v, Tensor) else v) for k, v in self.__dict__.items()}
-        return BenchScene(**fields)
+        return replace(self, inputs=self.inputs.to(device=device))
 
 
 def grid_shape(n: int, width: int, height: int) -> tuple[int, int]:
@@ -118,16 +104,18 @@ def instance_scene(n_instances: int, n_surfels: int, width: int, height: int, se
     means = (torch.einsum("jab,nb->jna", rot, points) + centres[:, None, :]).reshape(-1, 3)
     world_frames = torch.einsum("jab,nbc->jnac", rot, frames).reshape(-1, 3, 3)
     m = n_instances * n_surfels
-    return BenchScene(
+    if not m:
+        return None  # type: ignore[return-value]
+    inputs = RasterInputs(
         means=means.to(dtype),
         quats=matrix_to_quaternion(world_frames).to(dtype),
         scales=scales.repeat(n_instances, 1).to(dtype),
         opacities=(0.6 + 0.4 * torch.rand(n_surfels, generator=g, dtype=torch.float64)).repeat(n_instances).to(dtype),
         features=torch.rand(n_surfels, channels, generator=g, dtype=torch.float64).repeat(n_instances, 1).to(dtype),
-        K=K.to(dtype), width=width, height=height, n_instances=n_instances, n_surfels=n_surfels,
-        diameter_px=float(diameter_px),
+        K=K.to(dtype), width=width, height=height,
         background=torch.full((channels,), 0.5, dtype=dtype),
-    ) if m else None  # type: ignore[return-value]
+    )
+    return BenchScene(inputs, n_instances=n_instances, n_surfels=n_surfels, diameter_px=float(diameter_px))
 
 
 __all__ = ["BenchScene", "instance_scene", "grid_shape", "canonical_sphere", "fibonacci_sphere"]

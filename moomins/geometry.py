@@ -11,7 +11,10 @@ Two kinds of functions live here:
   differentiable (the model optimises poses through them);
 * transform helpers (``compose_*``, ``invert_*``, ``apply_*``, ``to_matrix4``) and
   ``rotation_angle_deg`` accept numpy arrays or torch tensors and return the same type;
-  ``umeyama`` is numpy float64 only (evaluation and initialisation, never differentiated).
+  ``umeyama`` is numpy float64 only (evaluation and initialisation, never differentiated);
+* two torch helpers that several parts share: ``fibonacci_sphere`` (the golden-angle spiral
+  of the sphere initialiser, the mesh views and the light probes) and ``pixel_rays``
+  (K^-1 (x, y, 1) at every pixel centre, for shading and the normal loss).
 
 This module imports nothing of moomins but its errors.
 """
@@ -102,6 +105,21 @@ def matrix_to_quaternion(R: Tensor) -> Tensor:
     return q / q.norm(dim=-1, keepdim=True)
 
 
+def quaternion_multiply(a: Tensor, b: Tensor) -> Tensor:
+    """Hamilton product a ⊗ b of (...,4) wxyz quaternions: the rotation R(a) R(b)."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        dim=-1,
+    )
+
+
 def _hat(v: Tensor) -> Tensor:
     """(...,3) → skew-symmetric (...,3,3) with hat(v) x = v × x."""
     zero = torch.zeros_like(v[..., 0])
@@ -189,6 +207,36 @@ def random_rotations_exact_angle(
     """
     axes = random_unit_vectors(n, generator=generator, dtype=dtype, device=device)
     return axis_angle_to_matrix(axes * math.radians(angle_deg))
+
+
+def fibonacci_sphere(n: int, phase: float, dtype: torch.dtype = torch.float32,
+                     device: torch.device | str | None = None) -> Tensor:
+    """(n,3) nearly uniform unit vectors on a golden-angle spiral, z from +1 towards -1.
+
+    Point k sits at height z_k = 1 − (2k + 1)/n and azimuth (k + ``phase``) × the golden angle
+    π(3 − √5). The sphere initialiser and the mesh views use ``phase=0.5``, the light probes'
+    Voronoi sites ``phase=0`` (each keeps the spiral it was measured with). Computed in float64,
+    returned in ``dtype``.
+    """
+    k = torch.arange(n, dtype=torch.float64, device=device)
+    z = 1.0 - (2.0 * k + 1.0) / n
+    r = torch.sqrt((1.0 - z * z).clamp_min(0.0))
+    phi = (k + phase) * math.pi * (3.0 - math.sqrt(5.0))
+    return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=-1).to(dtype)
+
+
+# ------------------------------------------------------------------------------ cameras (torch)
+
+
+def pixel_rays(K: Tensor, height: int, width: int) -> Tensor:
+    """K^-1 (x, y, 1) for every pixel centre (OpenCV: pixel (x, y) is centred at (x, y)); (H, W, 3)."""
+    ys, xs = torch.meshgrid(
+        torch.arange(height, dtype=K.dtype, device=K.device),
+        torch.arange(width, dtype=K.dtype, device=K.device),
+        indexing="ij",
+    )
+    pix = torch.stack([xs, ys, torch.ones_like(xs)], dim=-1)
+    return pix @ torch.linalg.inv(K).T
 
 
 # ----------------------------------------------------- rigid and similarity transforms (np/torch)

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from moomins.errors import ConfigError
+from moomins.geometry import pixel_rays
 
 SSIM_WINDOW = 11  # 3DGS: an 11×11 Gaussian window, sigma 1.5 (kornia's fixed sigma)
 SSIM_LAMBDA = 0.2
@@ -124,16 +125,6 @@ def mask_bce_loss(alpha: Tensor, m_a_kept: Tensor, eps: float = BCE_EPS,
     return bce.mean()
 
 
-def _pixel_rays(K: Tensor, height: int, width: int) -> Tensor:
-    """K^-1 (x, y, 1) at every pixel centre (OpenCV convention); (H, W, 3)."""
-    ys, xs = torch.meshgrid(
-        torch.arange(height, dtype=K.dtype, device=K.device),
-        torch.arange(width, dtype=K.dtype, device=K.device),
-        indexing="ij",
-    )
-    return torch.stack([xs, ys, torch.ones_like(xs)], dim=-1) @ torch.linalg.inv(K).T
-
-
 def normals_from_depth(depth: Tensor, K: Tensor) -> Tensor:
     """Unit surface normals (H, W, 3) from a depth map (H, W, 1), facing the camera (2DGS's n_surf).
 
@@ -146,7 +137,7 @@ def normals_from_depth(depth: Tensor, K: Tensor) -> Tensor:
     """
     height, width = depth.shape[:2]
     z = depth[..., 0]
-    rays = _pixel_rays(K.to(depth.dtype), height, width)
+    rays = pixel_rays(K.to(depth.dtype), height, width)
     points = z[..., None] * rays
     dx = points[1:-1, 2:] - points[1:-1, :-2]
     dy = points[2:, 1:-1] - points[:-2, 1:-1]

@@ -34,8 +34,8 @@ import torch
 from torch import Tensor
 
 from moomins.eval.tsdf import extract_surface, fuse, largest_component
-from moomins.geometry import matrix_to_quaternion
-from moomins.models.initialisers import fibonacci_sphere as sphere_directions
+from moomins.geometry import fibonacci_sphere as sphere_directions
+from moomins.geometry import matrix_to_quaternion, quaternion_multiply
 
 log = logging.getLogger("moomins")
 
@@ -69,7 +69,7 @@ class MeshResult:
 
 def fibonacci_sphere(n: int) -> np.ndarray:
     """(n,3) unit vectors spread evenly over the sphere (the sphere initialiser's spiral), numpy."""
-    return sphere_directions(n, torch.float64).numpy()
+    return sphere_directions(n, phase=0.5, dtype=torch.float64).numpy()
 
 
 def look_at(eye: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -100,17 +100,6 @@ def virtual_cameras(centre: np.ndarray, radius_b: float,
     return K, np.stack(Rs), np.stack(ts)
 
 
-def _quaternion_multiply(a: Tensor, b: Tensor) -> Tensor:
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], dim=-1)
-
-
 def render_depths(
     means: Tensor,
     quats: Tensor,
@@ -138,7 +127,7 @@ def render_depths(
         for k in range(R.shape[0]):
             Rk = torch.as_tensor(R[k], dtype=torch.float32, device=device)
             tk = torch.as_tensor(t[k], dtype=torch.float32, device=device)
-            q = _quaternion_multiply(matrix_to_quaternion(Rk)[None].expand_as(quats), quats)
+            q = quaternion_multiply(matrix_to_quaternion(Rk)[None].expand_as(quats), quats)
             out = rasterize(means @ Rk.T + tk, q, scales, opacities, features, Kt, resolution, resolution,
                             background=None, near=near, far=far)
             d = (out.median_depth if depth == "median" else out.depth)[..., 0]

@@ -12,23 +12,8 @@ from typing import Optional
 import torch
 from torch import Tensor
 
-from moomins.geometry import matrix_to_quaternion
+from moomins.geometry import matrix_to_quaternion, quaternion_multiply
 from moomins.models.surfels import ActivatedSurfels
-
-
-def quaternion_multiply(a: Tensor, b: Tensor) -> Tensor:
-    """Hamilton product a ⊗ b of (...,4) wxyz quaternions: the rotation R(a) R(b)."""
-    aw, ax, ay, az = a.unbind(-1)
-    bw, bx, by, bz = b.unbind(-1)
-    return torch.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        dim=-1,
-    )
 
 
 @dataclass

@@ -16,18 +16,9 @@ import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
 
-from moomins.geometry import matrix_to_quaternion
+from moomins.geometry import fibonacci_sphere, matrix_to_quaternion, quaternion_to_matrix
 from moomins.models.surfels import CanonicalSurfels
 from moomins.registry import SURFEL_INITIALISERS
-
-
-def fibonacci_sphere(count: int, dtype: torch.dtype = torch.float32) -> Tensor:
-    """(count,3) nearly uniform unit vectors (golden-angle spiral)."""
-    i = torch.arange(count, dtype=torch.float64) + 0.5
-    z = 1.0 - 2.0 * i / count
-    r = torch.sqrt((1.0 - z * z).clamp_min(0.0))
-    phi = i * math.pi * (3.0 - math.sqrt(5.0))
-    return torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=-1).to(dtype)
 
 
 def frames_with_normal(normals: Tensor) -> Tensor:
@@ -87,7 +78,7 @@ def sphere_surfels(
     """
     if radius <= 0 or count < 1:
         raise ValueError(f"sphere initialiser needs radius > 0 and count >= 1, got {radius}, {count}")
-    directions = fibonacci_sphere(count)
+    directions = fibonacci_sphere(count, phase=0.5)
     means = directions * radius + (center if center is not None else 0.0)
     scale = torch.from_numpy(nearest_neighbour_scale(means.numpy())).float()
     return _surfels(means, frames_with_normal(directions), scale,
@@ -142,8 +133,6 @@ def project_albedo(
     R (J,3,3), t (J,3), K (3,3), image (H,W,C), visible_masks (J,H,W) bool. Returns how many
     surfels received a colour (the others keep theirs).
     """
-    from moomins.geometry import quaternion_to_matrix
-
     with torch.no_grad():
         a = surfels.activated()
         H, W, C = image.shape

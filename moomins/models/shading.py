@@ -28,17 +28,6 @@ from moomins.models.illumination import Illumination
 ALPHA_SHADE_MIN = 0.05  # SV shades only where the accumulated opacity exceeds this
 
 
-def pixel_rays(K: Tensor, height: int, width: int) -> Tensor:
-    """K^-1 (x, y, 1) for every pixel centre (OpenCV: pixel (x, y) is centred at (x, y)); (H, W, 3)."""
-    ys, xs = torch.meshgrid(
-        torch.arange(height, dtype=K.dtype, device=K.device),
-        torch.arange(width, dtype=K.dtype, device=K.device),
-        indexing="ij",
-    )
-    pix = torch.stack([xs, ys, torch.ones_like(xs)], dim=-1)
-    return pix @ torch.linalg.inv(K).T
-
-
 def _rays_at(K: Tensor, flat_index: Tensor, width: int) -> Tensor:
     """K^-1 (x, y, 1) (n, 3) at the pixels with row-major flat indices (n,) only."""
     xs = (flat_index % width).to(K.dtype)

@@ -7,7 +7,8 @@ import math
 import torch
 
 from moomins.geometry import matrix_to_quaternion, quaternion_to_matrix, random_rotations_exact_angle
-from moomins.models.compose import compose_instances, gaussian_dropout_mask, quaternion_multiply
+from moomins.geometry import quaternion_multiply
+from moomins.models.compose import compose_instances, gaussian_dropout_mask
 from moomins.models.initialisers import sphere_surfels
 from tests.rasterizers.dense_reference import dense_rasterize
 

@@ -17,13 +17,13 @@ from moomins.models.illumination.cubemap import (
     seam_padding_index,
     texel_centre_directions,
 )
+from moomins.geometry import fibonacci_sphere
 from moomins.models.illumination.nearest import NearestProbeGrid, brute_force_nearest
 from moomins.models.illumination.probes import wendland_weights
 from moomins.models.illumination.voronoi import (
     KAPPA_TABLE,
     build_site_lookup,
     cell_of_direction,
-    fibonacci_sphere,
     kappa_from_roughness,
     soft_voronoi_all_sites,
     soft_voronoi_gathered,
@@ -192,13 +192,13 @@ def test_kappa_table_interpolation() -> None:
 
 
 def test_fibonacci_sphere_is_unit_and_balanced() -> None:
-    pts = fibonacci_sphere(2048)
+    pts = fibonacci_sphere(2048, phase=0.0)
     torch.testing.assert_close(pts.norm(dim=-1), torch.ones(2048))
     assert float(pts.mean(0).abs().max()) < 1e-3
 
 
 def test_lookup_table_holds_nearest_sites_sorted() -> None:
-    sites = fibonacci_sphere(100)[None]
+    sites = fibonacci_sphere(100, phase=0.0)[None]
     table = build_site_lookup(sites, resolution=4, sites_per_cell=5)
     centres = texel_centre_directions(4)
     ref = (centres @ sites[0].T).topk(5, dim=-1).indices

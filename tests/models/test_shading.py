@@ -10,7 +10,8 @@ import torch.nn.functional as F
 
 from moomins.errors import ConfigError
 from moomins.models.illumination import Illumination
-from moomins.models.shading import DeferredShader, composite, pixel_rays, reflected_direction
+from moomins.geometry import pixel_rays
+from moomins.models.shading import DeferredShader, composite, reflected_direction
 
 K_TINY = torch.tensor([[4.0, 0.0, 1.5], [0.0, 5.0, 1.0], [0.0, 0.0, 1.0]])
 

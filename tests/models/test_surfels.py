@@ -6,7 +6,8 @@ import numpy as np
 import torch
 
 from moomins.geometry import quaternion_to_matrix, random_rotations_exact_angle, rotation_angle_deg
-from moomins.models.initialisers import fibonacci_sphere, point_cloud_surfels, sphere_surfels
+from moomins.geometry import fibonacci_sphere
+from moomins.models.initialisers import point_cloud_surfels, sphere_surfels
 from moomins.models.poses import InstancePoses
 from moomins.models.surfels import CanonicalSurfels
 from moomins.registry import SURFEL_INITIALISERS
@@ -28,7 +29,7 @@ def test_sphere_surfels_are_tangent_with_outward_normals() -> None:
 
 
 def test_fibonacci_sphere_is_nearly_uniform() -> None:
-    d = fibonacci_sphere(2000)
+    d = fibonacci_sphere(2000, phase=0.5)
     assert torch.allclose(d.norm(dim=-1), torch.ones(2000), atol=1e-6)
     assert float(d.mean(0).norm()) < 1e-3
 

@@ -31,12 +31,12 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from moomins.errors import ConfigError
+from moomins.geometry import fibonacci_sphere
 from moomins.models.illumination.nearest import NearestProbeGrid
 from moomins.models.illumination.voronoi import (
     KAPPA_TABLE,
     build_site_lookup,
     cell_of_direction,
-    fibonacci_sphere,
     kappa_from_roughness,
     soft_voronoi_gathered,
 )
@@ -104,7 +104,7 @@ class NearField(nn.Module):
         self.num_blend = min(int(num_blend), self.num_probes)
         self.refresh_every = int(refresh_every)
         self.refresh_angle = float(refresh_angle)
-        sites = fibonacci_sphere(num_sites)[None].repeat(num_probes, 1, 1)
+        sites = fibonacci_sphere(num_sites, phase=0.0)[None].repeat(num_probes, 1, 1)
         self.sites = nn.Parameter(sites)
         self.colours = nn.Parameter(torch.full((num_probes, num_sites), float(init_colour)))
         self.blend_logits = nn.Parameter(torch.full((num_probes,), float(init_blend_logit)))

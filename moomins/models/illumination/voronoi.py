@@ -25,8 +25,6 @@ between rebuilds gradients reach the directions and colours of the tabulated sit
 
 from __future__ import annotations
 
-import math
-
 import torch
 from torch import Tensor
 
@@ -34,17 +32,6 @@ from moomins.models.illumination.cubemap import direction_to_face_uv, texel_cent
 
 # kappa at roughness 9 r = 0, 1, ..., 9 (SV's table).
 KAPPA_TABLE: tuple[float, ...] = (1500.0, 900.0, 320.0, 110.0, 38.4, 13.4, 4.7, 1.64, 0.57, 0.0)
-
-
-def fibonacci_sphere(n: int, dtype: torch.dtype = torch.float32, device=None) -> Tensor:
-    """n nearly uniform unit directions (n, 3) on a Fibonacci spiral (z from +1 towards -1)."""
-    i = torch.arange(n, dtype=torch.float64, device=device)
-    z = 1.0 - (2.0 * i + 1.0) / n
-    radius = torch.sqrt((1.0 - z * z).clamp_min(0.0))
-    golden_angle = math.pi * (3.0 - math.sqrt(5.0))
-    phi = golden_angle * i
-    pts = torch.stack([radius * torch.cos(phi), radius * torch.sin(phi), z], dim=-1)
-    return pts.to(dtype)
 
 
 def kappa_from_roughness(roughness: Tensor, table: Tensor) -> Tensor:

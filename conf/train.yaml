@@ -1,6 +1,9 @@
-# Entry point config of `python -m moomins.train`. Experiments are chosen with
-# `+experiment=NAME` (so `experiment` is deliberately not in the defaults list).
+# Entry point config of `python -m moomins.train`. Every group's schema and defaults are in
+# moomins/configs/ (the top level's, seed / tag / ckpt_path, in run.py::TrainConfig).
+# Experiments are chosen with `+experiment=NAME` (so `experiment` is deliberately not in the
+# defaults list).
 defaults:
+  - base_train
   - data: synthetic
   - model: moomins
   - rasterizer: auto
@@ -9,13 +12,6 @@ defaults:
   - callbacks: default
   - trainer: default
   - _self_
-
-seed: 0
-# Short free-text tag shown in the run summary and written to metrics.json.
-tag: null
-# Resume from a checkpoint of an earlier run of the same config (RUN/tensorboard/checkpoints/
-# *.ckpt; the surfel count may have changed since the start).
-ckpt_path: null
 
 hydra:
   run:

@@ -1,5 +1,10 @@
 # Ground-truth poses perturbed by exactly rot_deg degrees (random axes) and exactly trans
 # scene units (random directions); sphere geometry. The paper's XYZ protocol: 5 deg / 30 mm.
+# The keys and their types: moomins/configs/initialisation.py (base_gt_noise); the values are here.
+defaults:
+  - base_gt_noise
+  - _self_
+
 name: gt_noise
 rot_deg: 5.0
 trans: 30.0

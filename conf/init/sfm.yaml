@@ -2,6 +2,11 @@
 # upsampled instance crops, matches gated by the colour layout around each keypoint,
 # COLMAP mapping keeping every model, depth flips resolved by visibility, PnP registration
 # and model merging, best guesses (flagged) for the rest.
+# The keys and their types: moomins/configs/initialisation.py (base_sfm); the values are here.
+defaults:
+  - base_sfm
+  - _self_
+
 name: sfm
 features:                 # moomins/init/features.py
   target_size: 150.0      # object size (px) after upsampling the crop

@@ -2,6 +2,11 @@
 # shared PINHOLE camera with fixed K, COLMAP SIFT, exhaustive matching, incremental mapping,
 # the largest model. Changed from COLMAP's defaults: fixed intrinsics (focal length,
 # principal point, extra parameters not refined), one camera, one thread and the run's seed.
+# The keys and their types: moomins/configs/initialisation.py (base_sfm_plain); the values are here.
+defaults:
+  - base_sfm_plain
+  - _self_
+
 name: sfm_plain
 sift: {}                  # COLMAP SiftExtractionOptions overrides, e.g. {peak_threshold: 0.002}
 mapper: {}                # IncrementalMapper/Triangulator/Pipeline overrides, e.g. the relaxed

@@ -1,2 +1,4 @@
 # Rasterizer backend "auto" (see moomins/rasterizers/base.py for the contract).
-name: auto
+defaults:
+  - base_rasterizer
+  - _self_

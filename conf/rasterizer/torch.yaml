@@ -1,2 +1,6 @@
 # Rasterizer backend "torch" (see moomins/rasterizers/base.py for the contract).
+defaults:
+  - base_rasterizer
+  - _self_
+
 name: torch

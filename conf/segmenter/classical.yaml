@@ -1,6 +1,11 @@
 # Offline instance segmentation of objects on a plain support (no learned weights):
 # robust background colour field, shadow rejection, morphology, convex completion,
 # watershed for touching instances, fragments rejected. See moomins/init/classical.py.
+# The keys and their types: moomins/configs/initialisation.py (base_classical); the values are here.
+defaults:
+  - base_classical
+  - _self_
+
 name: classical
 threshold: 6.0          # robust sigmas from the support colour that make a pixel foreground
 shadow_angle: 2.0       # darker pixels within this RGB angle of the support are shadow-like

@@ -1,7 +1,5 @@
-# Lightning Trainer arguments (manual optimisation: one optimiser step per training step).
-max_steps: 3000
-accelerator: auto
-devices: 1
-log_every_n_steps: 10
-enable_progress_bar: true
-deterministic: false
+# Lightning Trainer arguments (manual optimisation: one optimiser step per training step); the
+# values are the schema's, moomins/configs/run.py::TrainerConfig.
+defaults:
+  - base_trainer
+  - _self_

@@ -1,0 +1,97 @@
+"""The ``callbacks`` group: the training loop's strategies and the run's callbacks, with their defaults.
+
+``adc`` and ``instance_removal`` configure the strategies the training step calls after every
+optimizer update (:mod:`moomins.strategy`); the rest configure Lightning callbacks
+(:mod:`moomins.callbacks`). ``conf/callbacks/default.yaml`` starts from :class:`CallbacksConfig`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional, Union
+
+from moomins.eval.mesh import MeshOptions
+
+
+@dataclass
+class DensityConfig:
+    """``callbacks.adc``: adaptive density control (:mod:`moomins.strategy.density`).
+
+    Step counts are 2DGS's for ``reference_steps`` (30k) and scale with the run like the model's
+    schedule (:func:`moomins.schedule.scaled_density_steps`).
+    """
+
+    mode: str = "multi_instance"  # multi_instance (Eq. tau_new) | standard (Eq. tresh on the composed image) | off
+    grad_threshold: float = 0.0002  # tau on the mean NDC positional gradient
+    densify_from: int = 500
+    densify_until: int = 15000
+    densify_every: int = 100
+    reset_every: int = 3000  # opacity reset interval
+    reference_steps: Optional[int] = None  # None: the model's (model.reference_steps)
+    schedule_scale: Optional[Union[int, float, str]] = None  # "auto" or a number; None: the model's
+    min_interval: int = 10  # the scaled densify interval never drops below this many steps
+    # steps without densification after an opacity reset (not scaled: the opacity lr is per step)
+    reset_pause: int = 100
+    min_reset_every: int = 200  # the scaled reset interval never drops below this
+    clone_scale: float = 0.01  # x extent: clone at or below, split above
+    prune_opacity: float = 0.05
+    reset_opacity: float = 0.01
+    prune_world_scale: float = 0.1  # x extent, after the first reset
+    prune_screen_px: float = 20.0  # screen radius, after the first reset
+    max_surfels: int = 20000  # growth cap (CPU runs stay bounded)
+
+
+@dataclass
+class RemovalConfig:
+    """``callbacks.instance_removal``: robust instance removal (:mod:`moomins.strategy.removal`)."""
+
+    enabled: bool = True
+    at_fractions: list[float] = field(default_factory=lambda: [0.5, 0.7, 0.9])  # of trainer.max_steps
+    steps: list[int] = field(default_factory=list)  # and at these absolute steps
+    every_n_steps: int = 0  # and every this many steps (0: off)
+    threshold_sigma: float = 2.0
+    max_fraction: float = 0.2  # of ALL instances, over the whole run
+
+
+@dataclass
+class EvaluationConfig:
+    """``callbacks.evaluation``."""
+
+    every_n_steps: int = 100  # MRE/MTE logged every this many steps (0: only at the start and end)
+
+
+@dataclass
+class MeshEvalConfig:
+    """``callbacks.mesh_eval``: the mesh of the canonical object and its Chamfer distance."""
+
+    enabled: bool = True
+    stages: list[str] = field(default_factory=lambda: ["init", "final"])  # mesh_init.ply, mesh.ply
+    icp: bool = True  # refine the pose alignment by similarity ICP before d_c
+    icp_scale_range: list[float] = field(default_factory=lambda: [0.5, 2.0])  # reject an ICP whose scale leaves this range (x the start's)
+    opaque_init: bool = True  # "init" mesh of the surfels made opaque (they start at opacity 0.1)
+    mesh: MeshOptions = field(default_factory=MeshOptions)  # lengths relative to the object radius
+
+
+@dataclass
+class ImageLoggingConfig:
+    """``callbacks.image_logging``: TensorBoard images."""
+
+    enabled: bool = True
+    every_n_steps: int = 500  # 0: only at the end
+    log_mesh: bool = True
+
+
+@dataclass
+class CallbacksConfig:
+    """The ``callbacks`` group."""
+
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    adc: DensityConfig = field(default_factory=DensityConfig)
+    instance_removal: RemovalConfig = field(default_factory=RemovalConfig)
+    mesh_eval: MeshEvalConfig = field(default_factory=MeshEvalConfig)
+    image_logging: ImageLoggingConfig = field(default_factory=ImageLoggingConfig)
+    progress_bar: bool = True  # step, loss, surfels, MRE (needs trainer.enable_progress_bar)
+
+
+__all__ = ["CallbacksConfig", "DensityConfig", "RemovalConfig", "EvaluationConfig", "MeshEvalConfig",
+           "ImageLoggingConfig"]

@@ -20,12 +20,7 @@ from moomins.errors import ConfigError
 from moomins.geometry import pixel_rays
 
 SSIM_WINDOW = 11  # 3DGS: an 11×11 Gaussian window, sigma 1.5 (kornia's fixed sigma)
-SSIM_LAMBDA = 0.2
 BCE_EPS = 1e-6
-
-DEFAULT_WEIGHTS: dict[str, float] = {"photometric": 1.0, "mask": 1.0, "normal": 0.05, "distortion": 1000.0}
-# 2DGS's schedule (of 30k steps): distortion from step 3000, normal consistency from step 7000.
-DEFAULT_START_STEPS: dict[str, int] = {"photometric": 0, "mask": 0, "normal": 7000, "distortion": 3000}
 
 
 def _to_nchw(image: Tensor) -> Tensor:
@@ -50,54 +45,18 @@ def l1_loss(est: Tensor, ref: Tensor) -> Tensor:
     return (est - ref).abs().mean()
 
 
-def photometric_loss(est: Tensor, ref: Tensor, lam: float = SSIM_LAMBDA) -> Tensor:
+def photometric_loss(est: Tensor, ref: Tensor, lam: float) -> Tensor:
     """L_p = (1 − λ) L1(I_ref,mask, I_est,mask) + λ (1 − SSIM), Eq. (photometric loss), MooMIns Sec. 4.4.
 
     Args:
         est: (H, W, C) masked render I_est,mask.
         ref: (H, W, C) masked reference I_ref,mask.
-        lam: λ, the D-SSIM weight (0.2 as 3DGS).
+        lam: λ, the D-SSIM weight (``model.loss.lambda_ssim``; 3DGS's is 0.2).
 
     Returns:
         a scalar.
     """
     return (1.0 - lam) * l1_loss(est, ref) + lam * (1.0 - ssim_map(est, ref).mean())
-
-
-def gaussian_blur(image: Tensor, sigma_px: float) -> Tensor:
-    """(H, W, C) image blurred by a separable Gaussian of ``sigma_px`` (zero padding, renormalised
-    at the border so that a constant image stays constant)."""
-    if sigma_px <= 0:
-        return image
-    radius = max(1, int(round(3.0 * sigma_px)))
-    x = torch.arange(-radius, radius + 1, dtype=image.dtype, device=image.device)
-    kernel = torch.exp(-0.5 * (x / sigma_px) ** 2)
-    kernel = kernel / kernel.sum()
-    channels = image.shape[-1]
-    planes = image.permute(2, 0, 1)[None]  # (1, C, H, W)
-    ones = torch.ones_like(planes[:, :1])
-
-    def separable(t: Tensor) -> Tensor:
-        c = t.shape[1]
-        t = F.conv2d(t, kernel.view(1, 1, 1, -1).expand(c, 1, 1, -1), padding=(0, radius), groups=c)
-        return F.conv2d(t, kernel.view(1, 1, -1, 1).expand(c, 1, -1, 1), padding=(radius, 0), groups=c)
-
-    blurred = separable(planes) / separable(ones)
-    return blurred[0].permute(1, 2, 0).reshape(image.shape[:-1] + (channels,))
-
-
-def coarse_to_fine_sigma(step: int, sigma_start_px: float, until_step: int) -> float:
-    """Blur of the coarse-to-fine schedule at ``step``: linear from sigma_start_px to 0 at until_step.
-
-    Not in the paper. Initial translations off by a good fraction of an object (the XYZ protocol's
-    30 mm, the demo's 5 % of the camera distance) leave rendered and photographed instances
-    barely overlapping, and sharp textures then give pose gradients that point anywhere.
-    Comparing blurred images and masks first widens the basin (the classical coarse-to-fine of
-    image registration); the blur is gone long before the end, so the optimum is unchanged.
-    """
-    if until_step <= 0 or step >= until_step:
-        return 0.0
-    return float(sigma_start_px) * (1.0 - step / until_step)
 
 
 def mask_bce_loss(alpha: Tensor, m_a_kept: Tensor, eps: float = BCE_EPS,
@@ -179,44 +138,18 @@ def distortion_loss(distortion: Tensor) -> Tensor:
     return distortion.mean()
 
 
-def term_active(name: str, step: int, start_steps: Optional[Mapping[str, int]] = None) -> bool:
-    """Whether loss term ``name`` is on at ``step`` (from its start step on; defaults :data:`DEFAULT_START_STEPS`)."""
-    starts = {**DEFAULT_START_STEPS, **dict(start_steps or {})}
-    return step >= int(starts.get(name, 0))
-
-
-def total_loss(
-    terms: Mapping[str, Optional[Tensor]],
-    weights: Optional[Mapping[str, float]] = None,
-    step: int = 0,
-    start_steps: Optional[Mapping[str, int]] = None,
-) -> tuple[Tensor, dict[str, Tensor]]:
+def total_loss(terms: Mapping[str, Optional[Tensor]], weights: Mapping[str, float]) -> tuple[Tensor, dict[str, Tensor]]:
     """L = L_p + β L_m + γ L_n + δ L_d, Eq. (final loss), MooMIns Sec. 4.4.
 
     Args:
-        terms: unweighted scalar terms by name ("photometric", "mask", "normal", "distortion", or
-            any name that ``weights`` gives a weight); a term not yet active may be None (not
-            computed).
-        weights: overrides of :data:`DEFAULT_WEIGHTS` (1, β = 1, γ = 0.05, δ = 1000).
-        step: the training step.
-        start_steps: overrides of :data:`DEFAULT_START_STEPS`; a term counts from its start step on.
+        terms: unweighted scalar terms by name ("photometric", "mask", "normal", "distortion");
+            None for a term that is off at this step (not computed; it counts 0).
+        weights: the weight of every term by name (``model.loss.weights``: 1, β, γ, δ).
 
     Returns:
-        (loss, weighted): the scalar sum and every term weighted (0 while inactive), for logging.
+        (loss, weighted): the scalar sum and every term weighted (0 while off), for logging.
     """
-    w = {**DEFAULT_WEIGHTS, **dict(weights or {})}
-    unknown = sorted(set(terms) - set(w))
-    if unknown:
-        raise ConfigError(f"losses: no weight for term(s) {unknown}; known: {sorted(w)}")
     like = next((t for t in terms.values() if t is not None), None)
     zero = like.new_zeros(()) if like is not None else torch.zeros(())
-    weighted: dict[str, Tensor] = {}
-    for name, value in terms.items():
-        if not term_active(name, step, start_steps):
-            weighted[name] = zero
-            continue
-        if value is None:
-            raise ConfigError(f"losses: term {name!r} is active at step {step} but was not computed")
-        weighted[name] = float(w[name]) * value
-    loss = sum(weighted.values(), zero)
-    return loss, weighted
+    weighted = {name: zero if value is None else float(weights[name]) * value for name, value in terms.items()}
+    return sum(weighted.values(), zero), weighted

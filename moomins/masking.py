@@ -30,9 +30,15 @@ with C_pre the premultiplied shaded colour (no background) and α the rendered o
 
 Masks are float tensors in {0, 1} of shape (H, W) (or (H, W, 1)); images are (H, W, C).
 Visible masks of different instances are assumed disjoint (a pixel shows one instance).
+
+:class:`MaskedTargets` is the reference side of one masked pair (Eq. 1 and the masks Eqs. 2-3
+need), made by :func:`masked_targets` for a training step (the datamodule) and for the
+renders of instance removal and image logging; :meth:`MaskedTargets.render` is the render side.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -127,3 +133,46 @@ def masked_render(c_pre: Tensor, alpha: Tensor, m_diff_kept: Tensor, m_v_drop: T
     """
     keep = (1.0 - _as_channel_mask(m_diff_kept, c_pre)) * (1.0 - _as_channel_mask(m_v_drop, c_pre))
     return keep * c_pre + background.to(c_pre.dtype) * (1.0 - keep * alpha)
+
+
+@dataclass
+class MaskedTargets:
+    """The reference side of one masked pair of Eqs. 1-3: the kept set Q, its masks and I_ref,mask.
+
+    A dataclass of tensors, so that Lightning moves it to the model's device as a batch.
+    """
+
+    step: Tensor  # () long: the training step this item is for (-1 outside training)
+    kept: Tensor  # (J,) bool: Q
+    kept_index: Tensor  # (Q,) long
+    background: Tensor  # (C,) this step's background colour
+    target: Tensor  # (H, W, C) I_ref,mask (Eq. 1)
+    m_v_kept: Tensor  # (H, W) M_v,kept
+    m_a_kept: Tensor  # (H, W) M_a,kept
+    m_diff_kept: Tensor  # (H, W) M_a,kept AND NOT M_v,kept
+    m_v_drop: Tensor  # (H, W) M_v,drop
+    band: Tensor  # (H, W) the mask-boundary band the mask loss ignores (zeros: none)
+
+    def render(self, c_pre: Tensor, alpha: Tensor) -> Tensor:
+        """I_est,mask for these targets (Eqs. 2-3, :func:`masked_render`); c_pre (H, W, C), alpha (H, W, 1)."""
+        return masked_render(c_pre, alpha, self.m_diff_kept, self.m_v_drop, self.background)
+
+
+def masked_targets(image: Tensor, visible: Tensor, amodal: Tensor, kept: Tensor, background: Tensor,
+                   band_px: int = 0, step: int = -1) -> MaskedTargets:
+    """The :class:`MaskedTargets` of the kept set ``kept`` (J,) bool over ``background`` (C,).
+
+    image (H, W, C); visible, amodal (J, H, W). D is every instance not in Q, removed ones
+    included: their pixels show something the canonical object must not explain, so they mask
+    the render like dropped ones. ``band_px``: width of the mask-boundary band (0: none).
+    """
+    masks = aggregate_masks(visible, amodal, kept)
+    return MaskedTargets(
+        step=torch.tensor(int(step)),
+        kept=kept,
+        kept_index=torch.nonzero(kept, as_tuple=False).squeeze(1),
+        background=background,
+        target=masked_reference(image, masks["m_v_kept"], background),
+        band=boundary_band(masks["m_a_kept"], band_px),
+        **masks,
+    )

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from plyfile import PlyData, PlyElement
 
+from moomins.callbacks.evaluation import PoseMetrics, StageResult
 from moomins.geometry import quaternion_to_matrix
 from moomins.scene import MultiInstanceScene
 
@@ -110,25 +111,27 @@ def write_renders(directory: Path, render: np.ndarray, alpha: np.ndarray, scene:
 
 
 def instance_records(mask_ids: np.ndarray, gt_index: Optional[np.ndarray], removed: np.ndarray,
-                     final: Optional[dict[str, Any]], removal_errors: Optional[np.ndarray] = None) -> list[dict]:
+                     final: Optional[PoseMetrics], removal_errors: Optional[np.ndarray] = None) -> list[dict]:
+    """metrics.json's "instances": per instance its mask id, GT match, removal and final errors."""
+    per_instance = final is not None and final.re_deg is not None and final.te is not None
     records = []
     for j in range(len(mask_ids)):
         records.append({
             "mask_id": int(mask_ids[j]),
             "gt_index": None if gt_index is None or gt_index[j] < 0 else int(gt_index[j]),
             "removed": bool(removed[j]),
-            "re_deg": None if not final else _finite_or_none(final["re_deg"][j]),
-            "te": None if not final else _finite_or_none(final["te"][j]),
+            "re_deg": _finite_or_none(final.re_deg[j]) if per_instance else None,
+            "te": _finite_or_none(final.te[j]) if per_instance else None,
             "removal_error": None if removal_errors is None else _finite_or_none(removal_errors[j]),
         })
     return records
 
 
-def metrics_block(result: Optional[dict[str, Any]]) -> dict[str, Optional[float]]:
-    result = result or {}
-    return {key: _finite_or_none(result.get(key)) for key in ("mre_deg", "mte", "chamfer")} | {
-        key: _finite_or_none(result.get(key)) for key in ("chamfer_est_to_gt", "chamfer_gt_to_est")
-    }
+def metrics_block(result: Optional[StageResult]) -> dict[str, Optional[float]]:
+    """metrics.json's "init" / "final": MRE, MTE and d_c (both directions), null where not computed."""
+    values = result.scalars() if result is not None else {}
+    return {key: _finite_or_none(values.get(key)) for key in ("mre_deg", "mte", "chamfer", "chamfer_est_to_gt",
+                                                              "chamfer_gt_to_est")}
 
 
 def write_metrics(path: Path, payload: dict[str, Any]) -> None:

@@ -8,7 +8,11 @@ Typical calls (DESIGN.md, "Contracts")::
 
 With ``trainer.max_steps=0`` the command loads and validates everything, prints a one-screen
 summary of the scene and exits 0. Problems a user can fix (a missing file, a bad option) end
-with one ``error:`` line naming the file or option and exit code 2, never a traceback.
+with one ``error:`` line naming the file or option and exit code 2, never a traceback. A value
+of the wrong type fails earlier, when Hydra composes the config (its message names the key).
+
+A multirun (``-m``) runs every job: a job that fails prints its ``error:`` line and the next one
+starts; at the end the command lists the failed jobs and exits non-zero.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import logging
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 # OpenMP threads that spin while waiting steal the cores that the rasterizer's own worker
@@ -24,17 +29,24 @@ from pathlib import Path
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 
+from moomins.configs.store import check_config, register_schemas
 from moomins.errors import ConfigError, MoominsError
 
 log = logging.getLogger("moomins")
+# The YAML files name their schemas (``defaults: [base_model, _self_]``): they must be in
+# Hydra's ConfigStore before anything composes conf/ (this run, the tests, other entry points).
+register_schemas()
 
 
 def validate_config(cfg: DictConfig) -> None:
-    """Check the values that would otherwise fail deep inside a run."""
+    """Check the keys and the values that would otherwise fail deep inside a run."""
     from moomins.registry import RASTERIZERS, SCENE_READERS
 
+    check_config(cfg)
     steps = cfg.trainer.max_steps
     if not isinstance(steps, int) or steps < 0:
         raise ConfigError(f"trainer.max_steps must be an integer >= 0, got {steps!r}")
@@ -84,7 +96,7 @@ def run(cfg: DictConfig) -> int:
         timings["segmentation"] = time.time() - started
         log.info("segmenter=%s: %d instances (%.1f s)", report.get("name", segmenter), scene.J,
                  timings["segmentation"])
-    out_dir = Path(hydra.core.hydra_config.HydraConfig.get().runtime.output_dir)
+    out_dir = Path(HydraConfig.get().runtime.output_dir)
     train_scene(cfg, scene, out_dir, reference=reference, timings=timings)
     print(run_summary(out_dir))
     return 0
@@ -103,14 +115,17 @@ def run_summary(out_dir: Path) -> str:
 
     lines = [f"moomins: {row['steps']} steps in {row['time'] / 60:.1f} min "
              f"(rasterizer {metrics.get('rasterizer')}, {metrics.get('surfels')} surfels)"]
-    for label, prefix in (("init ", "init "), ("final", "")):
-        lines.append(f"  {label}: MRE {fmt(row[prefix + 'MRE'], 'deg')}, MTE {fmt(row[prefix + 'MTE'], units)}, "
-                     f"d_c {fmt(row[prefix + 'd_c'], units)}")
+    if metrics.get("ground_truth") is False:
+        lines.append("  no ground truth: poses and mesh only")
+    else:
+        for label, prefix in (("init ", "init "), ("final", "")):
+            lines.append(f"  {label}: MRE {fmt(row[prefix + 'MRE'], 'deg')}, MTE {fmt(row[prefix + 'MTE'], units)}, "
+                         f"d_c {fmt(row[prefix + 'd_c'], units)}")
     timings = metrics.get("timings") or {}
     if timings:
         lines.append("  stages : " + ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()))
-    written = [name for name in ("poses.json", "canonical.ply", "mesh.ply", "metrics.json", "renders/",
-                                 "tensorboard/") if (out_dir / name.rstrip("/")).exists()]
+    written = [name for name in ("poses.json", "canonical.ply", "mesh_init.ply", "mesh.ply", "metrics.json",
+                                 "renders/", "tensorboard/") if (out_dir / name.rstrip("/")).exists()]
     lines.append(f"  outputs: {out_dir.resolve()} ({', '.join(written)})")
     return "\n".join(lines)
 
@@ -120,19 +135,49 @@ def run_summary(out_dir: Path) -> str:
 CONFIG_DIR = str(Path(__file__).resolve().parent.parent / "conf")
 
 
+@dataclass
+class JobOutcome:
+    """How one run (one job of a multirun) ended."""
+
+    label: str  # "#N (overrides)" for a multirun job
+    code: int  # its exit code
+    multirun: bool
+
+
+# The outcomes of the jobs this process ran (Hydra's basic launcher runs them one after another).
+OUTCOMES: list[JobOutcome] = []
+
+
 @hydra.main(config_path=CONFIG_DIR, config_name="train", version_base="1.3")
-def _hydra_main(cfg: DictConfig) -> None:
+def _hydra_main(cfg: DictConfig) -> int:
+    """Hydra's task function: one run. It returns its exit code and never exits the process, so
+    that a multirun goes on with the next job after a failed one."""
     try:
         code = run(cfg)
     except MoominsError as error:
         print(f"error: {error}", file=sys.stderr)
-        sys.exit(error.exit_code)
-    sys.exit(code)
+        code = error.exit_code
+    hydra_cfg = HydraConfig.get()
+    multirun = hydra_cfg.mode == RunMode.MULTIRUN
+    label = f"#{hydra_cfg.job.num} ({' '.join(hydra_cfg.overrides.task)})" if multirun else "the run"
+    OUTCOMES.append(JobOutcome(label, code, multirun))
+    return code
+
+
+def exit_code(outcomes: list[JobOutcome]) -> int:
+    """The command's exit code; a multirun with failed jobs lists them on stderr."""
+    failed = [o for o in outcomes if o.code != 0]
+    if failed and any(o.multirun for o in outcomes):
+        print(f"error: {len(failed)} of {len(outcomes)} jobs failed: {'; '.join(o.label for o in failed)}",
+              file=sys.stderr)
+    return max((o.code for o in failed), default=0)
 
 
 def main() -> None:
     """Console-script entry point (``moomins-train``)."""
+    OUTCOMES.clear()
     _hydra_main()
+    sys.exit(exit_code(OUTCOMES))
 
 
 if __name__ == "__main__":

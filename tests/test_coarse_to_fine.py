@@ -6,7 +6,9 @@ import numpy as np
 import torch
 from scipy import ndimage
 
-from moomins.losses import coarse_to_fine_sigma, gaussian_blur, mask_bce_loss
+from moomins.blur import gaussian_blur
+from moomins.losses import mask_bce_loss
+from moomins.schedule import coarse_to_fine_sigma
 from moomins.masking import boundary_band
 
 

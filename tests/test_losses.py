@@ -10,10 +10,8 @@ import torch
 import torch.nn.functional as F
 from skimage.metrics import structural_similarity
 
-from moomins.errors import ConfigError
+from moomins.configs.model import LossStarts, LossWeights
 from moomins.losses import (
-    DEFAULT_START_STEPS,
-    DEFAULT_WEIGHTS,
     distortion_loss,
     l1_loss,
     mask_bce_loss,
@@ -21,9 +19,9 @@ from moomins.losses import (
     normals_from_depth,
     photometric_loss,
     ssim_map,
-    term_active,
     total_loss,
 )
+from moomins.schedule import LOSS_TERMS
 
 K = torch.tensor([[20.0, 0.0, 7.0], [0.0, 22.0, 5.5], [0.0, 0.0, 1.0]], dtype=torch.float64)
 
@@ -64,12 +62,12 @@ def test_photometric_loss_combines_l1_and_dssim() -> None:
     ssim_inner = float(ssim_map(est, ref)[5:-5, 5:-5].mean())
     np.testing.assert_allclose(ssim_inner, full[5:-5, 5:-5].mean(), atol=1e-6)
     expected = 0.8 * l1 + 0.2 * (1 - float(ssim_map(est, ref).mean()))
-    assert float(photometric_loss(est, ref)) == pytest.approx(expected, abs=1e-12)
+    assert float(photometric_loss(est, ref, 0.2)) == pytest.approx(expected, abs=1e-12)
     assert float(photometric_loss(est, ref, lam=0.0)) == pytest.approx(l1, abs=1e-12)
     assert float(l1_loss(est, ref)) == pytest.approx(l1, abs=1e-12)
-    assert float(photometric_loss(ref, ref)) == pytest.approx(0.0, abs=1e-9)
+    assert float(photometric_loss(ref, ref, 0.2)) == pytest.approx(0.0, abs=1e-9)
     est32 = est.float().requires_grad_(True)
-    photometric_loss(est32, ref.float()).backward()
+    photometric_loss(est32, ref.float(), 0.2).backward()
     assert est32.grad is not None and bool(torch.isfinite(est32.grad).all())
 
 
@@ -143,24 +141,30 @@ def test_distortion_loss_is_the_mean() -> None:
     torch.testing.assert_close(distortion_loss(dist), dist.mean())
 
 
+def _active(terms: dict, step: int, starts: dict) -> dict:
+    """The terms a step computes: None before their start step (what the schedule's phase says)."""
+    return {name: (value if step >= starts.get(name, 0) else None) for name, value in terms.items()}
+
+
 def test_total_loss_weights_and_start_steps() -> None:
-    assert DEFAULT_WEIGHTS == {"photometric": 1.0, "mask": 1.0, "normal": 0.05, "distortion": 1000.0}
+    assert vars(LossWeights()) == {"photometric": 1.0, "mask": 1.0, "normal": 0.05, "distortion": 1000.0}
+    weights = vars(LossWeights())
     terms = {k: torch.tensor(v) for k, v in {"photometric": 0.5, "mask": 0.25, "normal": 0.2, "distortion": 1e-4}.items()}
     starts = {"normal": 100, "distortion": 50}
-    loss, parts = total_loss(terms, step=10, start_steps=starts)
+    loss, parts = total_loss(_active(terms, 10, starts), weights)
     assert float(loss) == pytest.approx(0.75)
     assert float(parts["normal"]) == 0.0 and float(parts["distortion"]) == 0.0
-    loss, parts = total_loss(terms, step=50, start_steps=starts)
+    loss, parts = total_loss(_active(terms, 50, starts), weights)
     assert float(loss) == pytest.approx(0.75 + 0.1) and float(parts["distortion"]) == pytest.approx(0.1)
-    loss, parts = total_loss(terms, step=100, start_steps=starts)
+    loss, parts = total_loss(_active(terms, 100, starts), weights)
     assert float(loss) == pytest.approx(0.75 + 0.1 + 0.01) and float(parts["normal"]) == pytest.approx(0.01)
-    loss, _ = total_loss(terms, weights={"mask": 2.0}, step=0, start_steps=starts)
+    loss, _ = total_loss(_active(terms, 0, starts), {**weights, "mask": 2.0})
     assert float(loss) == pytest.approx(1.0)
-    # Inactive terms need not be computed; active ones must be; unknown names are refused.
-    total_loss({"photometric": terms["photometric"], "normal": None}, step=0, start_steps=starts)
-    with pytest.raises(ConfigError):
-        total_loss({"normal": None}, step=100, start_steps=starts)
-    with pytest.raises(ConfigError):
-        total_loss({"typo": terms["mask"]})
-    assert term_active("normal", DEFAULT_START_STEPS["normal"]) and not term_active("normal", 0)
-    assert term_active("photometric", 0)
+    # Terms that are off are not computed; a term without a weight is refused.
+    total_loss({"photometric": terms["photometric"], "normal": None}, weights)
+    with pytest.raises(KeyError):
+        total_loss({"typo": terms["mask"]}, weights)
+    # 2DGS's start steps (of 30k): distortion from 3000, normal consistency from 7000
+    starts = vars(LossStarts())
+    assert set(starts) == set(LOSS_TERMS) and starts["normal"] == 7000 and starts["distortion"] == 3000
+    assert starts["photometric"] == 0 and starts["mask"] == 0

@@ -100,3 +100,23 @@ def test_dark_surfels_cannot_hide_in_the_background() -> None:
     bg = torch.rand(1)
     zero = masked_render(torch.zeros(1, 1, 1), torch.zeros(1, 1, 1), nothing, nothing, bg)
     torch.testing.assert_close(zero, masked_reference(image, nothing, bg))
+
+
+def test_masked_targets_are_eq_1_and_the_masks_of_eqs_2_3() -> None:
+    from moomins.masking import MaskedTargets, boundary_band, masked_targets
+
+    visible, amodal = random_masks()
+    kept = torch.tensor([True, False, True, False])
+    image, bg = torch.rand(6, 7, 3), torch.rand(3)
+    targets = masked_targets(image, visible, amodal, kept, bg, band_px=1, step=7)
+    assert isinstance(targets, MaskedTargets) and int(targets.step) == 7
+    masks = aggregate_masks(visible, amodal, kept)
+    for name, mask in masks.items():
+        assert torch.equal(getattr(targets, name), mask), name
+    assert targets.kept_index.tolist() == [0, 2]
+    assert torch.equal(targets.target, masked_reference(image, masks["m_v_kept"], bg))
+    assert torch.equal(targets.band, boundary_band(masks["m_a_kept"], 1))
+    c_pre, alpha = torch.rand(6, 7, 3), torch.rand(6, 7, 1)
+    assert torch.equal(targets.render(c_pre, alpha),
+                       masked_render(c_pre, alpha, masks["m_diff_kept"], masks["m_v_drop"], bg))
+    assert float(masked_targets(image, visible, amodal, kept, bg).band.sum()) == 0  # no band by default

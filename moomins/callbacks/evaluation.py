@@ -5,24 +5,72 @@ Pose errors are evo's APE after a Sim(3) alignment of camera-in-object poses
 (``moomins.eval.correspondence``), the paper's rule. Instances removed by robust instance
 removal keep their per-instance errors (computed with the alignment of the active ones) but do
 not enter MRE/MTE. The mesh and its Chamfer distance are computed where a ``mesh_evaluator``
-is given (at the start and the end only: it is expensive).
+is given (at the start and the end only: it is expensive). A scene without ground truth is a
+normal case: no error metrics, the meshes are still made.
+
+Results are typed: each stage gives a :class:`StageResult` (its :class:`PoseMetrics`, None
+without ground truth, and its :class:`~moomins.callbacks.mesh_eval.MeshMeasurement`, None
+without a mesh); ``finish_run`` writes metrics.json from them.
 """
 
 from __future__ import annotations
 
 import logging
-from typing import Any, Callable, Optional
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Optional
 
 import lightning as L
 import numpy as np
 import torch
 
+from moomins.callbacks.mesh_eval import MeshEvaluator, MeshMeasurement
 from moomins.eval.correspondence import match_by_iou
 from moomins.eval.poses import errors_under_alignment, pose_errors
 from moomins.geometry import DegenerateAlignmentError
 from moomins.scene import MultiInstanceScene
 
+if TYPE_CHECKING:
+    from moomins.models.system import MooMInsSystem
+
 log = logging.getLogger("moomins")
+
+
+@dataclass
+class PoseMetrics:
+    """MRE / MTE over the matched active instances, after the Sim(3) alignment onto the GT."""
+
+    mre_deg: float
+    mte: float
+    re_deg: Optional[np.ndarray] = None  # (J,) every matched instance's error (NaN: unmatched); None when restored
+    te: Optional[np.ndarray] = None
+    alignment: Optional[tuple] = None  # (s, R, t): estimated object frame -> GT object frame
+
+
+@dataclass
+class StageResult:
+    """One evaluation: the pose errors (None: no ground truth, or too few matched instances) and the mesh."""
+
+    poses: Optional[PoseMetrics] = None
+    mesh: Optional[MeshMeasurement] = None
+
+    def scalars(self) -> dict[str, Optional[float]]:
+        """The numbers metrics.json reports per stage (None: not computed)."""
+        p, m = self.poses, self.mesh
+        return {"mre_deg": None if p is None else p.mre_deg, "mte": None if p is None else p.mte,
+                "chamfer": None if m is None else m.chamfer,
+                "chamfer_est_to_gt": None if m is None else m.chamfer_est_to_gt,
+                "chamfer_gt_to_est": None if m is None else m.chamfer_gt_to_est}
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain numbers (checkpoints are loaded with torch.load(weights_only=True))."""
+        poses = None if self.poses is None else {"mre_deg": float(self.poses.mre_deg), "mte": float(self.poses.mte)}
+        return {"poses": poses, "mesh": None if self.mesh is None else dict(vars(self.mesh))}
+
+    @staticmethod
+    def from_dict(values: dict[str, Any]) -> "StageResult":
+        poses, mesh = values.get("poses"), values.get("mesh")
+        return StageResult(None if poses is None else PoseMetrics(**poses),
+                           None if mesh is None else MeshMeasurement(**mesh))
 
 
 def match_to_reference(scene: MultiInstanceScene, reference: Optional[MultiInstanceScene]) -> Optional[np.ndarray]:
@@ -51,7 +99,7 @@ class PoseEvaluator:
     def available(self) -> bool:
         return self.gt_index is not None
 
-    def __call__(self, R: np.ndarray, t: np.ndarray, active: np.ndarray) -> Optional[dict[str, Any]]:
+    def __call__(self, R: np.ndarray, t: np.ndarray, active: np.ndarray) -> Optional[PoseMetrics]:
         if self.gt_index is None:
             return None
         use = active & (self.gt_index >= 0)
@@ -73,71 +121,79 @@ class PoseEvaluator:
         re = np.full(len(R), np.nan)
         te = np.full(len(R), np.nan)
         re[matched], te[matched] = per_all
-        return {"mre_deg": errors.mre_deg, "mte": errors.mte, "re_deg": re, "te": te,
-                "alignment": errors.alignment}
+        return PoseMetrics(errors.mre_deg, errors.mte, re, te, errors.alignment)
 
 
 class EvaluationCallback(L.Callback):
     """Evaluate at the start, every ``every_n_steps`` (0: never in between) and at the end."""
 
-    def __init__(self, evaluator: PoseEvaluator, every_n_steps: int = 0,
-                 mesh_evaluator: Optional[Callable[[Any, str], dict[str, Any]]] = None) -> None:
+    def __init__(self, evaluator: PoseEvaluator, every_n_steps: int,
+                 mesh_evaluator: Optional[MeshEvaluator] = None) -> None:
         self.evaluator = evaluator
         self.every_n_steps = int(every_n_steps)
         self.mesh_evaluator = mesh_evaluator
-        self.results: dict[str, Optional[dict[str, Any]]] = {"init": None, "final": None}
+        self.results: dict[str, Optional[StageResult]] = {"init": None, "final": None}
         self.alignment: Optional[tuple] = None
+        self.latest_mre: Optional[float] = None  # the last MRE measured (the progress bar shows it)
 
-    def evaluate(self, system: Any, stage: str) -> Optional[dict[str, Any]]:
+    def evaluate(self, system: "MooMInsSystem", stage: str) -> StageResult:
         with torch.no_grad():
             R, t = system.poses.matrices()
         active = system.poses.active.detach().cpu().numpy()
-        result = self.evaluator(R.detach().cpu().double().numpy(), t.detach().cpu().double().numpy(), active)
-        if result is not None:
-            self.alignment = result["alignment"]
+        poses = self.evaluator(R.detach().cpu().double().numpy(), t.detach().cpu().double().numpy(), active)
+        if poses is not None:
+            self.alignment = poses.alignment
+        mesh = None
         if self.mesh_evaluator is not None and stage in ("init", "final"):
-            result = dict(result or {})
-            result.update(self.mesh_evaluator(system, stage, self.alignment))
-        return result
+            mesh = self.mesh_evaluator(system, stage, self.alignment)
+            if mesh is not None:
+                system.log_scalars(mesh.scalars(stage), int(system.global_step))
+        return StageResult(poses, mesh)
 
-    def _log(self, system: Any, result: Optional[dict[str, Any]], prefix: str) -> None:
-        if not result:
-            return
-        for key in ("mre_deg", "mte", "chamfer"):
-            value = result.get(key)
-            if value is not None and system.logger is not None:
-                system.logger.log_metrics({f"{prefix}/{key}": float(value)}, step=int(system.global_step))
-        if result.get("mre_deg") is not None:
-            system.progress_mre = float(result["mre_deg"])
+    def _log(self, system: "MooMInsSystem", result: StageResult, prefix: str) -> None:
+        values = result.scalars()
+        system.log_scalars({f"{prefix}/{key}": float(values[key]) for key in ("mre_deg", "mte", "chamfer")
+                            if values[key] is not None}, int(system.global_step))
+        if result.poses is not None:
+            self.latest_mre = float(result.poses.mre_deg)
 
     def state_dict(self) -> dict[str, Any]:
         # A resumed run keeps the "Init" of the run it resumes, not the poses at the checkpoint.
-        # Plain numbers only: checkpoints are loaded with torch.load(weights_only=True).
-        init = self.results.get("init") or {}
-        return {"init": {k: (None if v is None else float(v)) for k, v in init.items()
-                         if v is None or isinstance(v, (int, float, np.floating, np.integer))}}
+        init = self.results.get("init")
+        return {"init": None if init is None else init.to_dict()}
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        if state_dict.get("init"):
-            self.results["init"] = dict(state_dict["init"])
+        if state_dict.get("init") is not None:
+            self.results["init"] = StageResult.from_dict(state_dict["init"])
 
-    def on_train_start(self, trainer: L.Trainer, system: Any) -> None:
-        if self.results["init"] is not None and int(trainer.global_step) > 0:
+    def on_train_start(self, trainer: L.Trainer, system: "MooMInsSystem") -> None:
+        init = self.results["init"]
+        if init is not None and int(trainer.global_step) > 0:
+            mre = init.poses.mre_deg if init.poses is not None else float("nan")
             log.info("resumed at step %d: Init metrics are the checkpoint's (MRE %.3f deg)",
-                     int(trainer.global_step), self.results["init"].get("mre_deg") or float("nan"))
+                     int(trainer.global_step), mre)
             return
-        self.results["init"] = self.evaluate(system, "init")
-        self._log(system, self.results["init"], "eval_init")
-        if self.results["init"]:
-            log.info("init: MRE %.3f deg, MTE %.3f", self.results["init"]["mre_deg"], self.results["init"]["mte"])
+        self.results["init"] = init = self.evaluate(system, "init")
+        self._log(system, init, "eval_init")
+        _report("init", init, self.evaluator.available)
 
-    def on_train_batch_end(self, trainer: L.Trainer, system: Any, outputs: Any, batch: Any, batch_idx: int) -> None:
+    def on_train_batch_end(self, trainer: L.Trainer, system: "MooMInsSystem", outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
         step = int(trainer.global_step)
         if self.every_n_steps > 0 and step % self.every_n_steps == 0 and step < trainer.max_steps:
             self._log(system, self.evaluate(system, "periodic"), "eval")
 
-    def on_train_end(self, trainer: L.Trainer, system: Any) -> None:
-        self.results["final"] = self.evaluate(system, "final")
-        self._log(system, self.results["final"], "eval")
-        if self.results["final"]:
-            log.info("final: MRE %.3f deg, MTE %.3f", self.results["final"]["mre_deg"], self.results["final"]["mte"])
+    def on_train_end(self, trainer: L.Trainer, system: "MooMInsSystem") -> None:
+        self.results["final"] = final = self.evaluate(system, "final")
+        self._log(system, final, "eval")
+        _report("final", final, self.evaluator.available)
+
+
+def _report(stage: str, result: StageResult, has_gt: bool) -> None:
+    if result.poses is not None:
+        log.info("%s: MRE %.3f deg, MTE %.3f", stage, result.poses.mre_deg, result.poses.mte)
+    elif not has_gt:
+        log.info("%s: no ground truth: poses and mesh only", stage)
+
+
+__all__ = ["EvaluationCallback", "PoseEvaluator", "PoseMetrics", "StageResult", "match_to_reference"]

@@ -1,7 +1,7 @@
-"""Logging of a run: TensorBoard images and the final mesh, and the progress bar.
+"""TensorBoard images of a run and its final mesh.
 
-Scalars (every loss term, the surfel count, the active instances) are logged by the system's
-training step; MRE/MTE/d_c by the evaluation callback; ADC and removal events by their callbacks.
+Scalars (every loss term, the surfel count, the active instances, ADC and removal events) are
+logged by the system's training step; MRE/MTE/d_c by the evaluation callback.
 This module adds what needs a render or a mesh:
 
 * :class:`ImageLogging`: every ``every_n_steps`` steps (and at the end) one render of all active
@@ -12,22 +12,26 @@ This module adds what needs a render or a mesh:
   robust instance removal thresholds, relative to the largest), ``images/alpha`` and
   ``images/normals`` (camera-frame unit normals mapped to [0, 1]); at the end the final mesh as a
   TensorBoard mesh summary ``mesh/final`` (when a mesh evaluator made one).
-* :class:`MooMInsProgressBar`: the TQDM bar shows step, loss, surfel count and MRE when known
-  (``system.progress_mre``, set by the evaluation callback).
+
+The render is the one robust instance removal compares with the photo
+(:func:`moomins.strategy.removal.render_masked`).
 """
 
 from __future__ import annotations
 
 import logging
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import lightning as L
 import numpy as np
 import torch
-from lightning.pytorch.callbacks import TQDMProgressBar
 from torch import Tensor
 
-from moomins.callbacks.instance_removal import per_instance_errors, render_masked
+from moomins.callbacks.mesh_eval import MeshEvaluator
+from moomins.strategy.removal import CheckRender, per_instance_errors, render_masked
+
+if TYPE_CHECKING:
+    from moomins.models.system import MooMInsSystem
 
 log = logging.getLogger("moomins")
 
@@ -53,11 +57,11 @@ def heatmap(values: Tensor, valid: Optional[Tensor] = None) -> Tensor:
     return rgb
 
 
-def diagnostic_images(masked: dict[str, Any], visible: Tensor) -> dict[str, Tensor]:
+def diagnostic_images(check: CheckRender, visible: Tensor) -> dict[str, Tensor]:
     """The (H,W,3) images of one masked render (see the module docstring)."""
-    estimate, reference = masked["estimate"], masked["reference"]
-    raster = masked["rendered"]["raster"]
-    kept = masked["kept_index"]
+    estimate, reference = check.estimate, check.targets.target
+    raster = check.raster
+    kept = check.targets.kept_index
     inside = visible[kept].any(dim=0)
     l1 = (estimate - reference).abs().mean(dim=-1)
     errors = per_instance_errors(estimate, reference, visible, kept)
@@ -84,11 +88,12 @@ class ImageLogging(L.Callback):
     Args:
         image (H,W,C), visible (J,H,W), amodal (J,H,W): the scene arrays.
         every_n_steps: 0 logs only at the end.
-        mesh_source: an object with a ``meshes`` dict (``MeshEvaluator``) whose "final" entry is logged.
+        mesh_source: the mesh evaluator whose "final" mesh is logged (None: no mesh).
+        log_mesh: log that mesh.
     """
 
-    def __init__(self, image: Any, visible: Any, amodal: Any, every_n_steps: int = 500,
-                 mesh_source: Any = None, log_mesh: bool = True) -> None:
+    def __init__(self, image: np.ndarray, visible: np.ndarray, amodal: np.ndarray, every_n_steps: int,
+                 mesh_source: Optional[MeshEvaluator], log_mesh: bool) -> None:
         self.image = torch.as_tensor(np.asarray(image)).float()
         self.visible = torch.as_tensor(np.asarray(visible)).bool()
         self.amodal = torch.as_tensor(np.asarray(amodal)).bool()
@@ -98,17 +103,15 @@ class ImageLogging(L.Callback):
         self.logged_steps: list[int] = []
 
     @staticmethod
-    def _writer(system: Any) -> Any:
-        try:
-            logger = system.logger
-        except Exception:  # noqa: BLE001 - outside a Trainer
-            return None
-        experiment = getattr(logger, "experiment", None) if logger is not None else None
+    def _writer(system: "MooMInsSystem") -> Any:
+        experiment = getattr(system.logger, "experiment", None) if system.logger is not None else None
         return experiment if hasattr(experiment, "add_image") else None
 
-    def log_images(self, system: Any, step: int, tag: str = "images") -> dict[str, Tensor]:
+    def log_images(self, system: "MooMInsSystem", step: int, tag: str = "images") -> dict[str, Tensor]:
         active = system.poses.active.detach().cpu().bool()
-        images = diagnostic_images(render_masked(system, self.image, self.visible, self.amodal, active), self.visible)
+        check = render_masked(lambda kept: system.check_render(kept, step), self.image, self.visible, self.amodal,
+                              active)
+        images = diagnostic_images(check, self.visible)
         writer = self._writer(system)
         if writer is not None:
             for name, picture in images.items():
@@ -116,40 +119,21 @@ class ImageLogging(L.Callback):
         self.logged_steps.append(step)
         return images
 
-    def on_train_batch_end(self, trainer: L.Trainer, system: Any, outputs: Any, batch: Any, batch_idx: int) -> None:
+    def on_train_batch_end(self, trainer: L.Trainer, system: "MooMInsSystem", outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
         step = int(trainer.global_step)
         if self.every_n_steps > 0 and step % self.every_n_steps == 0 and step < trainer.max_steps:
             self.log_images(system, step)
 
-    def on_train_end(self, trainer: L.Trainer, system: Any) -> None:
+    def on_train_end(self, trainer: L.Trainer, system: "MooMInsSystem") -> None:
         step = int(trainer.global_step)
         self.log_images(system, step)
         writer = self._writer(system)
-        mesh = getattr(self.mesh_source, "meshes", {}).get("final") if self.mesh_source is not None else None
+        mesh = self.mesh_source.meshes.get("final") if self.mesh_source is not None else None
         if writer is not None and self.log_mesh and mesh is not None and len(mesh.faces) > 0:
             vertices = torch.as_tensor(np.asarray(mesh.vertices), dtype=torch.float32)[None]
             faces = torch.as_tensor(np.asarray(mesh.faces), dtype=torch.int32)[None]
             writer.add_mesh("mesh/final", vertices=vertices, faces=faces, global_step=step)
 
 
-class MooMInsProgressBar(TQDMProgressBar):
-    """TQDM bar with step, loss, surfel count and (once evaluated) MRE in degrees."""
-
-    def get_metrics(self, trainer: L.Trainer, pl_module: Any) -> dict[str, Any]:
-        logged = super().get_metrics(trainer, pl_module)
-        shown: dict[str, Any] = {"step": int(trainer.global_step)}
-        for source, name in (("loss/total", "loss"), ("surfels", "surfels")):
-            if source in logged:
-                shown[name] = logged[source]
-        if "surfels" in shown:
-            try:
-                shown["surfels"] = int(float(shown["surfels"]))
-            except (TypeError, ValueError):
-                pass
-        mre = getattr(pl_module, "progress_mre", None)
-        if mre is not None:
-            shown["mre"] = f"{float(mre):.3f}"
-        return shown
-
-
-__all__ = ["ImageLogging", "MooMInsProgressBar", "diagnostic_images", "heatmap"]
+__all__ = ["ImageLogging", "diagnostic_images", "heatmap"]

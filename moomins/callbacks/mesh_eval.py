@@ -1,7 +1,8 @@
 """The mesh of the current canonical object and its Chamfer distance, for the evaluation callback.
 
 ``MeshEvaluator(system, stage, alignment)`` is the ``mesh_evaluator`` of
-``moomins.callbacks.evaluation.EvaluationCallback`` (called at "init" and "final"):
+``moomins.callbacks.evaluation.EvaluationCallback`` (called at "init" and "final"; settings:
+``callbacks.mesh_eval``, :class:`~moomins.configs.callbacks.MeshEvalConfig`):
 
 * it extracts the mesh of the canonical surfels (``moomins.eval.mesh.extract_mesh``, with the
   run's own rasterizer backend) and writes ``mesh.ply`` at "final", ``mesh_init.ply`` at "init"
@@ -19,65 +20,80 @@
   transparent (opacity 0.1), so alpha >= 0.5 is reached almost nowhere and the mesh of the
   initialisation would be scraps instead of the sphere / SfM geometry it stands for.
 
-Returns {"chamfer", "chamfer_est_to_gt", "chamfer_gt_to_est"} (None where not computed) plus
-"mesh_vertices", "mesh_faces" and "mesh_seconds".
+Returns a :class:`MeshMeasurement` (d_c None where not computed), or None at a stage that is
+not configured.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import TYPE_CHECKING, Any, Optional
 
-from moomins.eval.mesh import MeshOptions, extract_mesh, write_mesh
+from moomins.configs.callbacks import MeshEvalConfig
+from moomins.eval.mesh import extract_mesh, write_mesh
+
+if TYPE_CHECKING:
+    from moomins.models.system import MooMInsSystem
 
 log = logging.getLogger("moomins")
 
 MESH_FILES = {"final": "mesh.ply", "init": "mesh_init.ply"}
 
 
+@dataclass
+class MeshMeasurement:
+    """The mesh of one stage and, where the scene has a GT mesh, its Chamfer distance (GT units)."""
+
+    vertices: int
+    faces: int
+    seconds: float
+    chamfer: Optional[float] = None  # d_c
+    chamfer_est_to_gt: Optional[float] = None
+    chamfer_gt_to_est: Optional[float] = None
+
+    def scalars(self, stage: str) -> dict[str, float]:
+        """``mesh_<stage>/<name>`` values (those computed), for the run's logger."""
+        values = {"chamfer": self.chamfer, "chamfer_est_to_gt": self.chamfer_est_to_gt,
+                  "chamfer_gt_to_est": self.chamfer_gt_to_est, "vertices": self.vertices, "faces": self.faces,
+                  "seconds": self.seconds}
+        return {f"mesh_{stage}/{key}": float(value) for key, value in values.items() if value is not None}
+
+
 class MeshEvaluator:
-    """Callable ``(system, stage, alignment) -> dict`` (see the module docstring).
+    """Callable ``(system, stage, alignment) -> MeshMeasurement | None`` (see the module docstring).
 
     Args:
         out_dir: the run directory (meshes are written there).
         gt_mesh: the GT ``trimesh.Trimesh`` in the GT object frame, GT units, or None.
-        options: mesh extraction settings.
-        stages: the stages that extract a mesh at all (others return nothing).
-        icp: refine the pose alignment by similarity ICP before measuring d_c.
-        opaque_init: at "init", extract the mesh of the surfels made opaque (see below).
-        icp_scale_range: an ICP result whose scale left this factor range around the starting
-            scale is rejected (d_c is then measured at the start, with a warning).
+        config: ``callbacks.mesh_eval``: the stages that extract a mesh at all, the extraction
+            settings, whether ICP refines the pose alignment before d_c (an ICP whose scale left
+            ``icp_scale_range`` around the starting scale is rejected), and whether the "init"
+            mesh is of the surfels made opaque.
     """
 
-    def __init__(self, out_dir: Path | str, gt_mesh: Any = None, options: Optional[MeshOptions] = None,
-                 stages: Sequence[str] = ("init", "final"), icp: bool = True, opaque_init: bool = True,
-                 icp_scale_range: tuple[float, float] = (0.5, 2.0)) -> None:
+    def __init__(self, out_dir: Path | str, gt_mesh: Any, config: MeshEvalConfig) -> None:
         self.out_dir = Path(out_dir)
         self.gt_mesh = gt_mesh
-        self.options = options or MeshOptions()
-        self.stages = tuple(stages)
-        self.icp = bool(icp)
-        self.opaque_init = bool(opaque_init)
-        self.icp_scale_range = (float(icp_scale_range[0]), float(icp_scale_range[1]))
+        self.config = config
         self.meshes: dict[str, Any] = {}  # stage -> trimesh.Trimesh (for logging)
 
-    def __call__(self, system: Any, stage: str, alignment: Optional[tuple] = None) -> dict[str, Any]:
-        empty = {"chamfer": None, "chamfer_est_to_gt": None, "chamfer_gt_to_est": None}
-        if stage not in self.stages:
-            return {}
+    def __call__(self, system: "MooMInsSystem", stage: str,
+                 alignment: Optional[tuple] = None) -> Optional[MeshMeasurement]:
+        if stage not in self.config.stages:
+            return None
         started = time.perf_counter()
         surf = system.surfels.activated()
         opacities = surf.opacities
-        if stage == "init" and self.opaque_init:
+        if stage == "init" and self.config.opaque_init:
             # The initial surfels are nearly transparent (2DGS starts at opacity 0.1), so almost no
             # pixel reaches alpha 0.5 and the standard extraction returns scraps; the geometry the
             # initialisation stands for (the paper's "Init" d_c: the sphere, or the SfM surfels)
             # is that of its surfels made opaque.
             opacities = opacities.detach().clamp_min(0.99)
-        rasterizer = getattr(system, "rasterize", None) or getattr(system, "rasterizer_name", "auto")
-        result = extract_mesh(surf.means, surf.quats, surf.scales, opacities, rasterizer, self.options)
+        result = extract_mesh(surf.means, surf.quats, surf.scales, opacities, system.rasterize, self.config.mesh)
         mesh = result.mesh
         self.meshes[stage] = mesh
         name = MESH_FILES.get(stage, f"mesh_{stage}.ply")
@@ -85,28 +101,25 @@ class MeshEvaluator:
             write_mesh(mesh, self.out_dir / name)
         else:
             log.warning("mesh extraction at %s gave no surface; %s not written", stage, name)
-        out: dict[str, Any] = dict(empty, mesh_vertices=int(len(mesh.vertices)), mesh_faces=int(len(mesh.faces)))
+        out = MeshMeasurement(vertices=int(len(mesh.vertices)), faces=int(len(mesh.faces)), seconds=0.0)
         if self.gt_mesh is not None and len(mesh.faces) > 0:
             chamfer = self._chamfer(mesh, alignment, stage)
-            out.update(chamfer=chamfer.d_c, chamfer_est_to_gt=chamfer.est_to_gt,
-                       chamfer_gt_to_est=chamfer.gt_to_est)
-        out["mesh_seconds"] = time.perf_counter() - started
-        _log_scalars(system, stage, out)
-        log.info("mesh at %s: %d vertices, %d faces%s (%.1f s)", stage, out["mesh_vertices"], out["mesh_faces"],
-                 f", d_c {out['chamfer']:.4g}" if out["chamfer"] is not None else "", out["mesh_seconds"])
+            out.chamfer, out.chamfer_est_to_gt, out.chamfer_gt_to_est = chamfer.d_c, chamfer.est_to_gt, chamfer.gt_to_est
+        out.seconds = time.perf_counter() - started
+        log.info("mesh at %s: %d vertices, %d faces%s (%.1f s)", stage, out.vertices, out.faces,
+                 f", d_c {out.chamfer:.4g}" if out.chamfer is not None else "", out.seconds)
         return out
-
 
     def _chamfer(self, mesh: Any, alignment: Optional[tuple], stage: str) -> Any:
         """d_c from the pose alignment (or the moment start), ICP-refined where that is sane."""
         from moomins.eval.chamfer import chamfer_distance, moment_init
 
         start = alignment if alignment is not None else moment_init(mesh, self.gt_mesh)
-        if not self.icp:
+        if not self.config.icp:
             return chamfer_distance(mesh, self.gt_mesh, init_sim3=start, icp=False)
         refined = chamfer_distance(mesh, self.gt_mesh, init_sim3=start, icp=True)
         ratio = float(refined.sim3[0]) / float(start[0]) if float(start[0]) != 0 else float("nan")
-        low, high = self.icp_scale_range
+        low, high = (float(v) for v in self.config.icp_scale_range)
         if not (low <= ratio <= high):
             # A similarity ICP can shrink the estimate onto a patch of the GT surface (one-sided
             # distance -> 0); such a "registration" would report a meaningless d_c.
@@ -116,26 +129,4 @@ class MeshEvaluator:
         return refined
 
 
-def _log_scalars(system: Any, stage: str, out: dict[str, Any]) -> None:
-    """TensorBoard scalars mesh_<stage>/{vertices, faces, seconds, chamfer*} where a logger exists."""
-    try:
-        logger = system.logger
-    except Exception:  # noqa: BLE001 - outside a Trainer
-        logger = None
-    if logger is None:
-        return
-    values = {f"mesh_{stage}/{key.replace('mesh_', '')}": float(value) for key, value in out.items()
-              if value is not None}
-    logger.log_metrics(values, step=int(getattr(system, "global_step", 0)))
-
-
-def mesh_options(cfg: Any) -> MeshOptions:
-    """:class:`MeshOptions` from the ``callbacks.mesh_eval.mesh`` mapping."""
-    from moomins.errors import reject_unknown_keys
-
-    values = dict(cfg or {})
-    reject_unknown_keys("callbacks.mesh_eval.mesh", values, MeshOptions)
-    return MeshOptions(**values)
-
-
-__all__ = ["MeshEvaluator", "mesh_options", "MESH_FILES"]
+__all__ = ["MeshEvaluator", "MeshMeasurement", "MESH_FILES"]

@@ -1,8 +1,8 @@
 """The training data of one scene: every item is one step's instance dropout and masked target.
 
 MooMIns trains on the same single image every step; what changes from step to step is the kept
-set Q (instance dropout, r_j = 60 %), the masks aggregated over Q and the random background
-colour (Sec. 4.4). Items are seeded by (seed, step), so a run is reproducible and an item does
+set Q (instance dropout, r_j: ``model.instance_dropout``), the masks aggregated over Q and the
+random background colour (Sec. 4.4). Items are seeded by (seed, step), so a run is reproducible and an item does
 not depend on the order in which items are drawn.
 """
 
@@ -17,7 +17,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from moomins.errors import ConfigError
-from moomins.masking import aggregate_masks, boundary_band, masked_reference
+from moomins.masking import MaskedTargets, masked_targets
 from moomins.scene import MultiInstanceScene
 
 
@@ -53,17 +53,28 @@ def background_colour(mode: str, channels: int, generator: torch.Generator) -> T
 
 
 class InstanceDropoutDataset(Dataset):
-    """Item k = the inputs of training step k (see the module docstring)."""
+    """Item k = the :class:`~moomins.masking.MaskedTargets` of training step k (see the module docstring).
+
+    Args:
+        scene: the scene (image and masks).
+        steps: the number of items (the run's length).
+        instance_dropout: r_j (``model.instance_dropout``).
+        background: ``model.background`` (random | black | white).
+        seed: the run's seed; item k draws from a generator seeded by (seed, k).
+        mask_band_px: ``model.mask_band_px`` (0: no band).
+        active: () -> (J,) bool, the instances still in play (all when None).
+    """
 
     def __init__(
         self,
         scene: MultiInstanceScene,
+        *,
         steps: int,
-        instance_dropout: float = 0.6,
-        background: str = "random",
-        seed: int = 0,
+        instance_dropout: float,
+        background: str,
+        seed: int,
+        mask_band_px: int,
         active: Optional[Callable[[], Tensor]] = None,
-        mask_band_px: int = 0,
     ) -> None:
         self.mask_band_px = int(mask_band_px)
         self.image = torch.from_numpy(np.ascontiguousarray(scene.image)).float()
@@ -81,43 +92,36 @@ class InstanceDropoutDataset(Dataset):
     def __len__(self) -> int:
         return self.steps
 
-    def __getitem__(self, step: int) -> dict[str, Tensor]:
+    def __getitem__(self, step: int) -> MaskedTargets:
         generator = torch.Generator().manual_seed(self.seed * 1_000_003 + int(step))
         active = self._active().detach().cpu().bool()
         kept = sample_kept_instances(active, self.rate, generator)
-        # D is every instance not in Q, removed ones included: their pixels show something
-        # the canonical object must not explain, so they mask the render like dropped ones.
-        masks = aggregate_masks(self.visible, self.amodal, kept)
         bg = background_colour(self.background, self.image.shape[-1], generator)
-        target = masked_reference(self.image, masks["m_v_kept"], bg)
-        return {
-            "step": torch.tensor(int(step)),
-            "kept": kept,
-            "kept_index": torch.nonzero(kept, as_tuple=False).squeeze(1),
-            "background": bg,
-            "target": target,
-            "m_a_band": boundary_band(masks["m_a_kept"], self.mask_band_px),
-            **masks,
-        }
+        return masked_targets(self.image, self.visible, self.amodal, kept, bg, self.mask_band_px, step=int(step))
 
 
 class MultiInstanceDataModule(L.LightningDataModule):
-    """A LightningDataModule over ONE scene (batch size 1, no workers: items are cheap)."""
+    """A LightningDataModule over ONE scene (batch size 1, no workers: items are cheap).
+
+    The keyword arguments are those of :class:`InstanceDropoutDataset`.
+    """
 
     def __init__(
         self,
         scene: MultiInstanceScene,
+        *,
         steps: int,
-        instance_dropout: float = 0.6,
-        background: str = "random",
-        seed: int = 0,
+        instance_dropout: float,
+        background: str,
+        seed: int,
+        mask_band_px: int,
         active: Optional[Callable[[], Tensor]] = None,
-        mask_band_px: int = 0,
     ) -> None:
         super().__init__()
         self.scene = scene
-        self.dataset = InstanceDropoutDataset(scene, steps, instance_dropout, background, seed, active,
-                                              mask_band_px)
+        self.dataset = InstanceDropoutDataset(scene, steps=steps, instance_dropout=instance_dropout,
+                                              background=background, seed=seed, mask_band_px=mask_band_px,
+                                              active=active)
 
     def train_dataloader(self) -> DataLoader:
         # Item k is step k's draw (seeded by k): a run resumed at step s continues with item s

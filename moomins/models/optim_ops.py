@@ -1,5 +1,10 @@
-"""Parameter surgery on the canonical surfels that keeps the Adam state aligned row by row.
+"""Every change of parameters or optimizer state between optimizer steps: typed ops that keep
+the Adam state aligned row by row.
 
+Density control, the visual-hull swap, robust instance removal and a pose reset all go through
+the ops here; nothing else writes a parameter or a moment between steps.
+
+Surfels. 
 Density control changes the number of surfels N between optimiser steps. Every surfel
 parameter (``means``, ``quats``, ``log_scales``, ``opacity_logits``, ``albedo``,
 ``roughness_logits``) lives in its own, equally named parameter group of the one Adam of the
@@ -19,8 +24,15 @@ Adam's ``step`` is one scalar per parameter (not per row) and is kept: 3DGS does
 bias correction then treats the new rows as mature (their first updates are small because their
 moments are zero).
 
-Ops (gsplat's ``strategy/ops.py`` split, written from the 3DGS/2DGS definitions):
-    :func:`duplicate` (clone), :func:`split`, :func:`remove`, :func:`reset_opacity`.
+Surfel ops (gsplat's ``strategy/ops.py`` split, written from the 3DGS/2DGS definitions):
+    :func:`duplicate` (clone), :func:`split`, :func:`remove`, :func:`reset_opacity`, and
+    :func:`replace_all` (a new initial geometry).
+
+Instances. The poses live in two parameter groups, ``pose_rotation`` (the 6D rotations, (J,6))
+and ``pose_translation`` ((J,3)), one row per instance:
+    :func:`remove_instances` (robust instance removal takes instances out of play for good) and
+    :func:`reset_pose` (instance j gets a new pose, and its rows of Adam's moments restart at
+    zero, so that the old pose's momentum does not carry it away again).
 """
 
 from __future__ import annotations
@@ -30,20 +42,22 @@ from typing import Optional
 import torch
 from torch import Tensor
 
+from moomins.geometry import matrix_to_rotation_6d, quaternion_to_matrix
+from moomins.models.poses import InstancePoses
 from moomins.models.surfels import PARAMETER_NAMES, CanonicalSurfels
-from moomins.rasterizers.projection import quaternion_to_matrix
 
 # Split children: 2DGS / 3DGS sample N = 2 children and divide the scales by 0.8 N = 1.6.
 SPLIT_CHILDREN = 2
 SPLIT_SCALE_DIVISOR = 1.6
 
 
-def surfel_group(optimizer: torch.optim.Optimizer, name: str) -> dict:
-    """The parameter group named ``name`` (one parameter, the surfel tensor of that name)."""
+def parameter_group(optimizer: torch.optim.Optimizer, name: str) -> dict:
+    """The parameter group named ``name``; it holds exactly one parameter (a surfel tensor, the
+    instances' rotations or translations)."""
     for group in optimizer.param_groups:
         if group.get("name") == name:
             if len(group["params"]) != 1:
-                raise ValueError(f"surfel group {name!r} must hold exactly one parameter, holds {len(group['params'])}")
+                raise ValueError(f"parameter group {name!r} must hold exactly one parameter, holds {len(group['params'])}")
             return group
     raise KeyError(f"optimizer has no parameter group named {name!r}; groups: "
                    f"{[g.get('name') for g in optimizer.param_groups]}")
@@ -88,7 +102,7 @@ def _apply(
         return
     for name in PARAMETER_NAMES:
         old, new = old_params[name], surfels.params[name]
-        group = surfel_group(optimizer, name)
+        group = parameter_group(optimizer, name)
         if group["params"][0] is not old:
             raise ValueError(f"optimizer group {name!r} does not hold surfels.params[{name!r}]: "
                              "was the surfel tensor replaced outside moomins.models.optim_ops?")
@@ -176,11 +190,36 @@ def reset_opacity(surfels: CanonicalSurfels, optimizer: Optional[torch.optim.Opt
                 entry.zero_()
 
 
+def remove_instances(poses: InstancePoses, indices: Tensor | list[int]) -> None:
+    """Take the instances ``indices`` out of play permanently (their poses and moments stay, unused)."""
+    poses.remove(indices)
+
+
+def reset_pose(poses: InstancePoses, optimizer: Optional[torch.optim.Optimizer], j: int, R: Tensor,
+               t: Tensor) -> None:
+    """Give instance ``j`` the pose T_c_o = (R (3,3), t (3,)) and zero its rows of the pose moments.
+
+    The other instances' rows, and Adam's step counts, are untouched.
+    """
+    with torch.no_grad():
+        poses.rot6d[j] = matrix_to_rotation_6d(R.to(poses.rot6d))
+        poses.trans[j] = t.to(poses.trans) / poses.trans_scale
+    if optimizer is None:
+        return
+    for name, param in (("pose_rotation", poses.rot6d), ("pose_translation", poses.trans)):
+        group = parameter_group(optimizer, name)
+        if group["params"][0] is not param:
+            raise ValueError(f"optimizer group {name!r} does not hold the poses' parameter")
+        for key, entry in optimizer.state.get(param, {}).items():
+            if torch.is_tensor(entry) and entry.shape == param.shape:
+                entry[j] = 0.0
+
+
 def check_aligned(surfels: CanonicalSurfels, optimizer: torch.optim.Optimizer) -> None:
     """Raise if any surfel group does not hold its parameter or a moment's shape differs from it."""
     for name in PARAMETER_NAMES:
         param = surfels.params[name]
-        group = surfel_group(optimizer, name)
+        group = parameter_group(optimizer, name)
         if group["params"][0] is not param:
             raise AssertionError(f"group {name!r} does not hold surfels.params[{name!r}]")
         for key, entry in optimizer.state.get(param, {}).items():
@@ -188,5 +227,5 @@ def check_aligned(surfels: CanonicalSurfels, optimizer: torch.optim.Optimizer) -
                 raise AssertionError(f"state {name}.{key} has shape {tuple(entry.shape)}, param {tuple(param.shape)}")
 
 
-__all__ = ["duplicate", "split", "remove", "reset_opacity", "check_aligned", "surfel_group",
-           "SPLIT_CHILDREN", "SPLIT_SCALE_DIVISOR"]
+__all__ = ["duplicate", "split", "remove", "reset_opacity", "replace_all", "remove_instances", "reset_pose",
+           "check_aligned", "parameter_group", "SPLIT_CHILDREN", "SPLIT_SCALE_DIVISOR"]

@@ -6,94 +6,70 @@ composed scene G_multi are never optimised (Sec. 4.4): gradients reach G_canon, 
 
 Optimisation is manual with ONE Adam whose parameter groups carry their own learning rates
 (Adam is per-parameter, so this equals one Adam per group, and Lightning counts one step per
-training step). Density control replaces surfel parameters between steps through
-``moomins.models.optim_ops``, which keeps the Adam moments aligned.
+training step). What a step uses (blur, frozen groups, warm-up, loss terms, learning rates) and
+what happens between steps comes from the run's :class:`~moomins.schedule.Schedule`. After the
+optimizer update the strategies run in this order (:meth:`MooMInsSystem.after_update`): density
+control (it changes N), then robust instance removal (:mod:`moomins.strategy`); before a step
+renders, the re-initialisers (:mod:`moomins.models.reinitialisers`). Every change of parameters
+or optimizer state between steps goes through :mod:`moomins.models.optim_ops`. The strategies'
+state and the Gaussian-dropout generator are part of the checkpoint.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Optional
 
 import lightning as L
 import torch
 from torch import Tensor
 
+from moomins.blur import gaussian_blur
+from moomins.configs.model import ModelConfig
 from moomins.losses import (
-    coarse_to_fine_sigma,
     distortion_loss,
-    gaussian_blur,
     mask_bce_loss,
     normal_consistency_loss,
     photometric_loss,
-    term_active,
     total_loss,
 )
-from moomins.masking import masked_render
+from moomins.masking import MaskedTargets
 from moomins.models.compose import ComposedScene, compose_instances, gaussian_dropout_mask
 from moomins.models.illumination import Illumination
 from moomins.models.poses import InstancePoses
+from moomins.models.reinitialisers import AlbedoPainter, HullBuilder
 from moomins.models.shading import DeferredShader
 from moomins.models.surfels import PARAMETER_NAMES, CanonicalSurfels
-from moomins.rasterizers import RasterOutput, get_rasterizer
-
-# The surfels' shape (held fixed before SystemConfig.shape_start_step); albedo and roughness
-# are not in it: painting the object while its shape waits is the point of the delay.
-SHAPE_GROUPS = ("means", "quats", "log_scales", "opacity_logits")
-
-
-@dataclass
-class LearningRates:
-    """Initial (and final, for the exponentially decaying ones) learning rates.
-
-    Surfel rates are 2DGS's; albedo and roughness Spherical Voronoi's; the position rate is
-    multiplied by the canonical extent and the pose translation rate is in units of the pose
-    module's reference length (see ``poses.py``), so both keep their meaning in any units.
-    """
-
-    means: float = 1.6e-4
-    means_final: float = 1.6e-6
-    quats: float = 1e-3
-    log_scales: float = 5e-3
-    opacity_logits: float = 0.05
-    albedo: float = 2.5e-3
-    roughness_logits: float = 6e-3
-    pose_rotation: float = 1e-3
-    pose_rotation_final: float = 1e-5
-    pose_translation: float = 1e-3
-    pose_translation_final: float = 1e-5
+from moomins.rasterizers import RasterInputs, RasterOutput, get_rasterizer
+from moomins.schedule import Events, Phase, Schedule
+from moomins.strategy.density import DensityState, DensityStrategy, RenderInfo
+from moomins.strategy.removal import RemovalState, RemovalStrategy, removal_scalars
 
 
 @dataclass
-class SystemConfig:
-    """The knobs of the method that the training step itself uses (conf/model/*.yaml)."""
+class Rendering:
+    """One render of G_multi: the rasterizer's G-buffer, the composed scene and the shaded colour."""
 
-    max_steps: int = 3000
-    gaussian_dropout: float = 0.3  # r_i
-    diffuse_warmup_steps: int = 700
-    lambda_ssim: float = 0.2
-    loss_weights: dict = field(default_factory=lambda: {"mask": 1.0, "normal": 0.05, "distortion": 1000.0})
-    loss_start: dict = field(default_factory=lambda: {"mask": 0, "normal": 7000, "distortion": 3000})
-    normal_depth: str = "median"  # which rendered depth L_n differentiates
-    blur_start_px: float = 0.0  # coarse-to-fine: initial blur of images and masks (pixels)
-    blur_until_step: int = 0  # ... decaying linearly to none at this step
-    coarse_translation_only: bool = False  # while blurred, only translations move
-    shape_start_step: int = 0  # surfel geometry (not albedo) is held fixed before this step
-    lr: LearningRates = field(default_factory=LearningRates)
-    seed: int = 0
-
-
-def exponential_lr(start: float, end: float, step: int, total: int) -> float:
-    """log-linear interpolation start → end over ``total`` steps (3DGS's position schedule)."""
-    if total <= 0 or start <= 0 or end <= 0:
-        return start
-    s = min(max(step / total, 0.0), 1.0)
-    return math.exp((1 - s) * math.log(start) + s * math.log(end))
+    raster: RasterOutput
+    scene: ComposedScene
+    c_pre: Tensor  # (H,W,C) premultiplied shaded colour C_pre, no background
+    shading: dict[str, Tensor]  # the shader's outputs (``color``, ``specular``, ``mask``)
 
 
 class MooMInsSystem(L.LightningModule):
-    """G_canon + P + U rendered by one rasterizer from the fixed camera K."""
+    """G_canon + P + U rendered by one rasterizer from the fixed camera K.
+
+    Args:
+        surfels, poses, illumination: the learnable parts.
+        K (3,3), width, height: the camera.
+        config: ``model`` (:class:`~moomins.configs.model.ModelConfig`).
+        schedule: the run's schedule.
+        rasterizer: a backend name (``rasterizer.name``).
+        seed: the run's seed (the Gaussian-dropout generator starts at seed + 17).
+        near, far: clipping planes (default: half the nearest, 100x the farthest instance depth).
+        density, removal: the strategies (None: off).
+        painter, hull: the re-initialisers the schedule's ``reinitialise`` event runs (None: none).
+    """
 
     def __init__(
         self,
@@ -103,10 +79,17 @@ class MooMInsSystem(L.LightningModule):
         K: Tensor,
         width: int,
         height: int,
-        rasterizer: str = "auto",
-        config: Optional[SystemConfig] = None,
+        *,
+        config: ModelConfig,
+        schedule: Schedule,
+        rasterizer: str,
+        seed: int,
         near: Optional[float] = None,
         far: Optional[float] = None,
+        density: Optional[DensityStrategy] = None,
+        removal: Optional[RemovalStrategy] = None,
+        painter: Optional[AlbedoPainter] = None,
+        hull: Optional[HullBuilder] = None,
     ) -> None:
         super().__init__()
         self.automatic_optimization = False
@@ -114,7 +97,8 @@ class MooMInsSystem(L.LightningModule):
         self.poses = poses
         self.illumination = illumination
         self.shader = DeferredShader(illumination)
-        self.config = config or SystemConfig()
+        self.config = config
+        self.schedule = schedule
         self.register_buffer("K", K.detach().clone().float())
         self.width, self.height = int(width), int(height)
         self.rasterizer_name = rasterizer
@@ -125,10 +109,11 @@ class MooMInsSystem(L.LightningModule):
         self.near = float(near if near is not None else 0.5 * depths.min().clamp_min(1e-6))
         self.far = float(far if far is not None else 100.0 * depths.max())
         self.extent = surfels.radius()
-        self._dropout_generator = torch.Generator().manual_seed(self.config.seed + 17)
-        self.last_render: dict[str, Any] = {}
-        # callables(system) run when the coarse phase ends (re-carve the geometry, re-paint).
-        self.coarse_end_hooks: list[Any] = []
+        self._dropout_generator = torch.Generator().manual_seed(int(seed) + 17)
+        self.density, self.removal = density, removal
+        self.density_state: Optional[DensityState] = density.initialize_state(surfels.n) if density else None
+        self.removal_state: Optional[RemovalState] = removal.initialize_state() if removal else None
+        self.painter, self.hull = painter, hull
 
     # ----------------------------------------------------------------------------- rendering
     def compose(self, kept_index: Tensor, dropout: bool) -> ComposedScene:
@@ -140,15 +125,13 @@ class MooMInsSystem(L.LightningModule):
             keep = gaussian_dropout_mask(self.surfels.n, rate, self._dropout_generator, self.K.device)
         return compose_instances(surf, R, t, kept_index.to(self.K.device), keep, rate)
 
-    def render(self, kept_index: Tensor, dropout: bool = False, diffuse_only: bool = False) -> dict[str, Any]:
+    def render(self, kept_index: Tensor, dropout: bool = False, diffuse_only: bool = False) -> Rendering:
         """Rasterise G_multi once (albedo + roughness as features) and shade it (deferred)."""
         scene = self.compose(kept_index, dropout)
         channels = scene.albedo.shape[1]
         features = torch.cat([scene.albedo, scene.roughness], dim=-1)
-        out: RasterOutput = self.rasterize(
-            scene.means, scene.quats, scene.scales, scene.opacities, features, self.K,
-            self.width, self.height, background=None, near=self.near, far=self.far,
-        )
+        out = RasterInputs(scene.means, scene.quats, scene.scales, scene.opacities, features, self.K,
+                           self.width, self.height, background=None, near=self.near, far=self.far).render(self.rasterize)
         shaded = self.shader(
             albedo_pre=out.features[..., :channels],
             roughness_pre=out.features[..., channels:channels + 1],
@@ -158,63 +141,87 @@ class MooMInsSystem(L.LightningModule):
             K=self.K,
             diffuse_only=diffuse_only,
         )
-        return {"raster": out, "scene": scene, "c_pre": shaded["color"], "shading": shaded}
+        return Rendering(raster=out, scene=scene, c_pre=shaded["color"], shading=shaded)
+
+    def check_render(self, kept_index: Tensor, step: int) -> tuple[Tensor, RasterOutput]:
+        """(C_pre, raster) of the instances ``kept_index`` without dropout, shaded as training step
+        ``step`` shades (the render instance removal and image logging compare with the photo)."""
+        with torch.no_grad():
+            rendered = self.render(kept_index.to(self.K.device), dropout=False,
+                                   diffuse_only=self.schedule.phase(step).diffuse_only)
+        return rendered.c_pre, rendered.raster
 
     # ------------------------------------------------------------------------------ training
-    def training_step(self, batch: dict[str, Tensor], batch_idx: int) -> Tensor:
-        cfg = self.config
+    def training_step(self, batch: MaskedTargets, batch_idx: int) -> Tensor:
         step = int(self.global_step)
-        self._apply_lr_schedule(step)
-        if step == (cfg.blur_until_step if cfg.coarse_translation_only else 0):
-            # The coarse phase moved the instances: whatever was derived from the initial poses
-            # (a carved geometry, a painted texture) is derived again from the new ones. Without
-            # a translation-only phase that happens once, before the first step.
-            for hook in self.coarse_end_hooks:
-                hook(self)
-        rendered = self.render(batch["kept_index"], dropout=True,
-                               diffuse_only=step < cfg.diffuse_warmup_steps)
-        out: RasterOutput = rendered["raster"]
-        # Eqs. 2–3: the render masked where kept instances are occluded, composited over this
-        # step's background; the target (Eq. 1) comes masked from the datamodule.
-        estimate = masked_render(rendered["c_pre"], out.alpha, batch["m_diff_kept"], batch["m_v_drop"],
-                                 batch["background"])
-        target, alpha, m_a_kept, band = batch["target"], out.alpha, batch["m_a_kept"], batch.get("m_a_band")
-        sigma = coarse_to_fine_sigma(step, cfg.blur_start_px, cfg.blur_until_step)
-        if sigma > 0.0:
-            estimate, target, alpha = gaussian_blur(estimate, sigma), gaussian_blur(target, sigma), gaussian_blur(alpha, sigma)
-            m_a_kept, band = gaussian_blur(m_a_kept[..., None], sigma)[..., 0], None
-        depth_for_normals = out.median_depth if cfg.normal_depth == "median" else out.depth
-        # Terms before their start step are not computed at all (the normal term is not cheap).
-        compute = {
-            "photometric": lambda: photometric_loss(estimate, target, cfg.lambda_ssim),
-            "mask": lambda: mask_bce_loss(alpha, m_a_kept, ignore=band),
-            "normal": lambda: normal_consistency_loss(out.normal, depth_for_normals, out.alpha, self.K),
-            "distortion": lambda: distortion_loss(out.distortion),
-        }
-        terms = {name: (f() if term_active(name, step, cfg.loss_start) else None) for name, f in compute.items()}
-        loss, weighted = total_loss(terms, cfg.loss_weights, step, cfg.loss_start)
-
+        phase = self.schedule.phase(step)
+        self.apply_learning_rates(phase)
+        if self.schedule.events(step).reinitialise:
+            self.reinitialise()
+        rendered = self.render(batch.kept_index, dropout=True, diffuse_only=phase.diffuse_only)
+        loss, weighted = self.loss(rendered, batch, phase)
         optimizer = self.optimizers()
         optimizer.zero_grad(set_to_none=True)
         self.manual_backward(loss)
         optimizer.step()
-        # Density control reads these after the step (means2d.grad is not a parameter's grad,
-        # so zero_grad leaves it alone).
-        self.last_render = {
-            "means2d": out.means2d,
-            "visible": out.visible,
-            "canonical_index": rendered["scene"].canonical_index,
-            "n_canonical": self.surfels.n,
-            "width": self.width,
-            "height": self.height,
-        }
         self.log("loss/total", loss.detach(), prog_bar=True)
         for name, value in weighted.items():
             self.log(f"loss/{name}", value.detach())
         self.log("surfels", float(self.surfels.n), prog_bar=True)
-        self.log("blur_px", sigma)
+        self.log("blur_px", phase.blur_px)
         self.log("instances_active", float(self.poses.active.sum()))
+        self.after_update(self.schedule.events(step + 1), rendered)
         return loss.detach()
+
+    def loss(self, rendered: Rendering, targets: MaskedTargets, phase: Phase) -> tuple[Tensor, dict[str, Tensor]]:
+        """L of Eq. "Final Loss" for one step, and its weighted terms (0 while a term is off)."""
+        cfg, out = self.config.loss, rendered.raster
+        # Eqs. 2–3: the render masked where kept instances are occluded, composited over this
+        # step's background; the target (Eq. 1) comes masked from the datamodule.
+        estimate = targets.render(rendered.c_pre, out.alpha)
+        target, alpha, m_a_kept, band = targets.target, out.alpha, targets.m_a_kept, targets.band
+        if phase.blur_px > 0.0:
+            estimate, target, alpha = (gaussian_blur(x, phase.blur_px) for x in (estimate, target, alpha))
+            m_a_kept, band = gaussian_blur(m_a_kept[..., None], phase.blur_px)[..., 0], None
+        depth = out.median_depth if self.config.normal_depth == "median" else out.depth
+        on = phase.losses  # a term is not computed before its start step (L_n is not cheap)
+        return total_loss({
+            "photometric": photometric_loss(estimate, target, cfg.lambda_ssim) if on.photometric else None,
+            "mask": mask_bce_loss(alpha, m_a_kept, ignore=band) if on.mask else None,
+            "normal": normal_consistency_loss(out.normal, depth, out.alpha, self.K) if on.normal else None,
+            "distortion": distortion_loss(out.distortion) if on.distortion else None,
+        }, vars(cfg.weights))
+
+    def after_update(self, events: Events, rendered: Rendering) -> None:
+        """What the schedule asks once ``events.step`` steps are done, in this order: density
+        control (it reads this step's positional gradients and changes N), then instance removal."""
+        if self.density is not None and self.density_state is not None:
+            info = RenderInfo.of(rendered.raster, rendered.scene, self.surfels.n, self.K, self.width, self.height)
+            change = self.density.step_post_backward(self.surfels, self.optimizer_torch(), self.density_state,
+                                                     events, info, self.extent, self._compose_active)
+            self.log_scalars(change.scalars(), events.step)
+        if self.removal is not None and self.removal_state is not None and events.removal_check:
+            errors = self.removal.instance_errors(lambda kept: self.check_render(kept, events.step),
+                                                  self.poses.active.detach().cpu().bool())
+            decision = self.removal.step_post_backward(self.poses, self.removal_state, events.step, errors)
+            self.log_scalars(removal_scalars(decision, errors, self.poses), events.step)
+
+    def _compose_active(self) -> ComposedScene:
+        """G_multi of all active instances, without dropout."""
+        return self.compose(torch.nonzero(self.poses.active, as_tuple=False).squeeze(1), dropout=False)
+
+    def reinitialise(self) -> None:
+        """The schedule's ``reinitialise`` event: re-carve the geometry, then re-paint the albedo."""
+        if self.hull is not None:
+            self.hull.build(self.surfels, self.poses, self.optimizer_torch())
+            self.extent = self.surfels.radius()
+        if self.painter is not None:
+            self.painter.paint(self.surfels, self.poses)
+
+    def log_scalars(self, values: dict[str, float], step: int) -> None:
+        """Write ``values`` to the run's logger at ``step`` (nothing outside a Trainer)."""
+        if values and self.logger is not None:
+            self.logger.log_metrics(values, step=step)
 
     # ------------------------------------------------------------------------ optimisation
     def parameter_groups(self) -> list[dict[str, Any]]:
@@ -232,33 +239,31 @@ class MooMInsSystem(L.LightningModule):
     def configure_optimizers(self) -> torch.optim.Optimizer:
         return torch.optim.Adam(self.parameter_groups(), eps=1e-15)
 
-    def _apply_lr_schedule(self, step: int) -> None:
-        lr, total = self.config.lr, self.config.max_steps
-        schedules = {
-            "means": (lr.means * self.extent, lr.means_final * self.extent),
-            "pose_rotation": (lr.pose_rotation, lr.pose_rotation_final),
-            "pose_translation": (lr.pose_translation, lr.pose_translation_final),
-        }
-        coarse = self.config.coarse_translation_only and step < self.config.blur_until_step
-        shape_frozen = step < self.config.shape_start_step
+    def apply_learning_rates(self, phase: Phase) -> None:
+        """Every parameter group's learning rate for the step of ``phase`` (:meth:`Schedule.learning_rate`)."""
         for group in self.optimizer_torch().param_groups:
             group.setdefault("initial_lr", group["lr"])
-            if group["name"] in schedules:
-                group["lr"] = exponential_lr(*schedules[group["name"]], step, total)
-            else:
-                group["lr"] = group["initial_lr"]
-            # The coarse phase aligns positions on blurred images and masks: rotations and the
-            # object would only learn the blur.
-            if coarse and group["name"] != "pose_translation":
-                group["lr"] = 0.0
-            if shape_frozen and group["name"] in SHAPE_GROUPS:
-                group["lr"] = 0.0
+            group["lr"] = self.schedule.learning_rate(group["name"], phase, group["initial_lr"], self.extent)
 
     def optimizer_torch(self) -> torch.optim.Optimizer:
         """The torch optimizer itself (Lightning wraps it)."""
         optimizer = self.optimizers()
         return getattr(optimizer, "optimizer", optimizer)
 
-    def surfel_optimizer(self) -> torch.optim.Optimizer:
-        """The torch optimizer (for density control's parameter surgery)."""
-        return self.optimizer_torch()
+    # --------------------------------------------------------------------------- checkpoint
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # Plain tensors and numbers: checkpoints are loaded with torch.load(weights_only=True).
+        checkpoint["moomins"] = {
+            "dropout_generator": self._dropout_generator.get_state(),
+            "density": None if self.density_state is None else self.density_state.to_dict(),
+            "removal": None if self.removal_state is None else self.removal_state.to_dict(),
+        }
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        saved = checkpoint.get("moomins") or {}
+        if saved.get("dropout_generator") is not None:
+            self._dropout_generator.set_state(saved["dropout_generator"])
+        if saved.get("density") is not None and self.density is not None:
+            self.density_state = DensityState.from_dict(saved["density"])
+        if saved.get("removal") is not None and self.removal is not None:
+            self.removal_state = RemovalState.from_dict(saved["removal"])

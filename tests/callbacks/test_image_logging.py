@@ -7,6 +7,8 @@ from types import SimpleNamespace
 import torch
 
 from moomins.callbacks.image_logging import diagnostic_images, heatmap
+from moomins.masking import masked_targets
+from moomins.strategy.removal import CheckRender
 
 
 def test_diagnostic_images_are_rgb_in_range_and_show_each_instance_error() -> None:
@@ -20,9 +22,10 @@ def test_diagnostic_images_are_rgb_in_range_and_show_each_instance_error() -> No
     normal = torch.zeros(H, W, 3)
     normal[..., 2] = -1.0
     raster = SimpleNamespace(alpha=torch.ones(H, W, 1), normal=normal)
-    masked = {"estimate": estimate, "reference": reference, "kept_index": torch.tensor([0, 1]),
-              "rendered": {"raster": raster}}
-    images = diagnostic_images(masked, visible)
+    # the photo (and background) black: the reference I_mask^ref is black too
+    targets = masked_targets(torch.zeros(H, W, 1), visible, visible, torch.tensor([True, True]), torch.zeros(1))
+    assert torch.equal(targets.target, reference) and targets.kept_index.tolist() == [0, 1]
+    images = diagnostic_images(CheckRender(targets, estimate, raster), visible)
     assert set(images) == {"target", "render", "error", "instance_error", "alpha", "normals"}
     for name, image in images.items():
         assert image.shape == (H, W, 3) and float(image.min()) >= 0 and float(image.max()) <= 1, name

@@ -9,7 +9,9 @@ import numpy as np
 import torch
 
 from moomins.callbacks.mesh_eval import MeshEvaluator
+from moomins.configs.callbacks import MeshEvalConfig
 from moomins.eval.mesh import MeshOptions
+from moomins.rasterizers import get_rasterizer
 from moomins.geometry import axis_angle_to_matrix
 from moomins.models.surfels import CanonicalSurfels
 from tests.eval.test_mesh import cube_surfels
@@ -23,6 +25,7 @@ class _System:
         means = means * torch.tensor(HALF, dtype=torch.float32)
         self.surfels = CanonicalSurfels(means, quats, torch.log(scales * 0.8), torch.logit(opacities),
                                         torch.zeros(len(means), 1), torch.zeros(len(means), 1))
+        self.rasterize = get_rasterizer("auto")
         self.global_step = 0
 
 
@@ -40,23 +43,23 @@ def _gt_and_alignment() -> tuple[object, tuple]:
 def test_chamfer_through_the_alignment_is_small_in_gt_units_and_the_mesh_is_written(tmp_path: Path) -> None:
     gt, alignment = _gt_and_alignment()
     options = MeshOptions(n_views=60, resolution=64, voxels_per_radius=30)  # coarse: frames are the point
-    evaluator = MeshEvaluator(tmp_path, gt_mesh=gt, options=options, icp=False)
+    evaluator = MeshEvaluator(tmp_path, gt, MeshEvalConfig(mesh=options, icp=False))
     system = _System()
     out = evaluator(system, "final", alignment)
     s = alignment[0]
-    assert (tmp_path / "mesh.ply").is_file() and out["mesh_faces"] > 1000
+    assert (tmp_path / "mesh.ply").is_file() and out.faces > 1000
     # GT units: 3 % of the GT box's half length (s x 1.0); a wrong direction, rotation or scale of
     # the alignment would put the meshes apart by about the box's size.
-    assert out["chamfer"] is not None and out["chamfer"] < 0.03 * s, out
-    assert out["chamfer_est_to_gt"] < 0.03 * s and out["chamfer_gt_to_est"] < 0.03 * s
+    assert out.chamfer is not None and out.chamfer < 0.03 * s, out
+    assert out.chamfer_est_to_gt < 0.03 * s and out.chamfer_gt_to_est < 0.03 * s
     # A stage that is not configured does nothing.
-    assert MeshEvaluator(tmp_path, gt_mesh=gt, options=options, stages=("final",))(system, "init", alignment) == {}
+    assert MeshEvaluator(tmp_path, gt, MeshEvalConfig(mesh=options, stages=["final"]))(system, "init", alignment) is None
 
 
 def test_without_gt_mesh_only_the_mesh_is_made(tmp_path: Path) -> None:
-    out = MeshEvaluator(tmp_path, options=MeshOptions(n_views=60, resolution=32, voxels_per_radius=15))(
-        _System(), "init", None)
-    assert out["chamfer"] is None and out["mesh_faces"] > 0 and (tmp_path / "mesh_init.ply").is_file()
+    out = MeshEvaluator(tmp_path, None, MeshEvalConfig(mesh=MeshOptions(n_views=60, resolution=32,
+                                                                         voxels_per_radius=15)))(_System(), "init", None)
+    assert out.chamfer is None and out.faces > 0 and (tmp_path / "mesh_init.ply").is_file()
 
 
 def test_init_mesh_is_of_the_surfels_made_opaque(tmp_path: Path) -> None:
@@ -64,10 +67,10 @@ def test_init_mesh_is_of_the_surfels_made_opaque(tmp_path: Path) -> None:
     with torch.no_grad():
         system.surfels.params["opacity_logits"].fill_(float(torch.logit(torch.tensor(0.02))))  # nearly transparent
     options = MeshOptions(n_views=60, resolution=32, voxels_per_radius=15)
-    evaluator = MeshEvaluator(tmp_path, options=options)
-    assert evaluator(system, "init", None)["mesh_faces"] > 0
-    assert evaluator(system, "final", None)["mesh_faces"] == 0  # nothing reaches alpha 0.5
-    assert MeshEvaluator(tmp_path, options=options, opaque_init=False)(system, "init", None)["mesh_faces"] == 0
+    evaluator = MeshEvaluator(tmp_path, None, MeshEvalConfig(mesh=options))
+    assert evaluator(system, "init", None).faces > 0
+    assert evaluator(system, "final", None).faces == 0  # nothing reaches alpha 0.5
+    assert MeshEvaluator(tmp_path, None, MeshEvalConfig(mesh=options, opaque_init=False))(system, "init", None).faces == 0
 
 
 def test_a_runaway_icp_scale_falls_back_to_the_pose_alignment(tmp_path: Path, monkeypatch) -> None:  # noqa: ANN001
@@ -83,7 +86,7 @@ def test_a_runaway_icp_scale_falls_back_to_the_pose_alignment(tmp_path: Path, mo
 
     monkeypatch.setattr(chamfer_module, "chamfer_distance", fake)
     gt, alignment = _gt_and_alignment()
-    evaluator = MeshEvaluator(tmp_path, gt_mesh=gt, options=MeshOptions(n_views=60, resolution=32,
-                                                                        voxels_per_radius=15))
+    evaluator = MeshEvaluator(tmp_path, gt, MeshEvalConfig(mesh=MeshOptions(n_views=60, resolution=32,
+                                                                            voxels_per_radius=15)))
     out = evaluator(_System(), "final", alignment)
-    assert calls == [True, False] and out["chamfer"] == 1.0
+    assert calls == [True, False] and out.chamfer == 1.0

@@ -1,4 +1,4 @@
-"""The callbacks built from conf/callbacks/default.yaml, and one short real run through all of them."""
+"""The callbacks and strategies built from conf/callbacks/default.yaml, and one short real run through all of them."""
 
 from __future__ import annotations
 
@@ -7,12 +7,14 @@ from pathlib import Path
 
 import pytest
 
-from moomins.callbacks import build_callbacks
-from moomins.callbacks.density import DensityControl
+from moomins.build import build_callbacks, build_system
 from moomins.callbacks.evaluation import EvaluationCallback
-from moomins.callbacks.image_logging import ImageLogging, MooMInsProgressBar
-from moomins.callbacks.instance_removal import InstanceRemoval
+from moomins.callbacks.image_logging import ImageLogging
+from moomins.callbacks.progress import MooMInsProgressBar
 from moomins.datamodules.readers import load_scene
+from moomins.registry import INITIALISERS
+from moomins.strategy.density import DensityStrategy
+from moomins.strategy.removal import RemovalStrategy
 from tests.conftest import compose_config
 
 
@@ -20,26 +22,37 @@ def _cfg(scene_dir: Path, *extra: str):  # noqa: ANN202
     return compose_config(["data=bop", f"data.scene_dir={scene_dir}", "rasterizer=auto", *extra])
 
 
-def test_default_config_builds_every_callback_in_order(tiny_die_scene_dir: Path, tmp_path: Path) -> None:
-    cfg = _cfg(tiny_die_scene_dir, "trainer.max_steps=3000")
-    scene = load_scene(cfg.data)
-    callbacks = build_callbacks(cfg, scene, None, tmp_path)
-    assert [type(c) for c in callbacks] == [EvaluationCallback, DensityControl, InstanceRemoval, ImageLogging,
-                                            MooMInsProgressBar]
-    assert callbacks[0].mesh_evaluator is not None
-    s = callbacks[1].schedule
-    assert (s.densify_from, s.densify_until, s.densify_every, s.reset_every) == (50, 1500, 10, 300)
-    assert callbacks[1].config.mode == "multi_instance" and callbacks[2].check_steps == {1500, 2100, 2700}
+def _system(cfg, scene):  # noqa: ANN001, ANN202
+    return build_system(cfg, scene, INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
 
-    standard = build_callbacks(_cfg(tiny_die_scene_dir, "callbacks.adc.mode=standard",
-                                    "trainer.enable_progress_bar=false"), scene, None, tmp_path)
-    assert standard[1].config.mode == "standard" and not any(isinstance(c, MooMInsProgressBar) for c in standard)
-    off = build_callbacks(_cfg(tiny_die_scene_dir, "callbacks.adc.mode=off", "callbacks.mesh_eval.enabled=false",
-                               "callbacks.instance_removal.enabled=false", "callbacks.image_logging.enabled=false"),
-                          scene, None, tmp_path)
+
+def test_default_config_builds_every_callback_in_order(tiny_die_scene_dir: Path, tmp_path: Path) -> None:
+    cfg = _cfg(tiny_die_scene_dir, "trainer.max_steps=3000", "model.surfels.count=50")
+    scene = load_scene(cfg.data)
+    callbacks = build_callbacks(cfg, scene, tmp_path)
+    assert [type(c) for c in callbacks] == [EvaluationCallback, ImageLogging, MooMInsProgressBar]
+    assert callbacks[0].mesh_evaluator is not None
+    assert callbacks[2].evaluation is callbacks[0]  # the bar shows the evaluation's MRE
+    system = _system(cfg, scene)
+    assert isinstance(system.density, DensityStrategy) and isinstance(system.removal, RemovalStrategy)
+    s = system.schedule.density
+    assert (s.densify_from, s.densify_until, s.densify_every, s.reset_every) == (50, 1500, 10, 300)
+    assert system.density.config.mode == "multi_instance" and set(system.schedule.removal_steps) == {1500, 2100, 2700}
+
+    standard_cfg = _cfg(tiny_die_scene_dir, "callbacks.adc.mode=standard", "trainer.enable_progress_bar=false",
+                        "model.surfels.count=50")
+    standard = build_callbacks(standard_cfg, scene, tmp_path)
+    assert _system(standard_cfg, scene).density.config.mode == "standard"
+    assert not any(isinstance(c, MooMInsProgressBar) for c in standard)
+    off_cfg = _cfg(tiny_die_scene_dir, "callbacks.adc.mode=off", "callbacks.mesh_eval.enabled=false",
+                   "callbacks.instance_removal.enabled=false", "callbacks.image_logging.enabled=false",
+                   "model.surfels.count=50")
+    off = build_callbacks(off_cfg, scene, tmp_path)
     assert [type(c) for c in off] == [EvaluationCallback, MooMInsProgressBar] and off[0].mesh_evaluator is None
+    off_system = _system(off_cfg, scene)
+    assert off_system.density is None and off_system.removal is None and off_system.schedule.density is None
     with pytest.raises(Exception, match="unknown keys"):
-        build_callbacks(_cfg(tiny_die_scene_dir, "+callbacks.adc.tresh=1"), scene, None, tmp_path)
+        build_callbacks(_cfg(tiny_die_scene_dir, "+callbacks.adc.tresh=1"), scene, tmp_path)
 
 
 def _tags(run_dir: Path) -> tuple[set[str], set[str], dict[str, list[float]]]:
@@ -87,10 +100,11 @@ def test_a_short_run_densifies_checks_instances_logs_images_and_writes_meshes(ti
 def test_progress_bar_shows_step_loss_surfels_and_mre_once_known() -> None:
     from types import SimpleNamespace
 
-    bar = MooMInsProgressBar()
+    evaluation = SimpleNamespace(latest_mre=None)
+    bar = MooMInsProgressBar(evaluation)
     trainer = SimpleNamespace(loggers=[], global_step=120,
                               progress_bar_metrics={"loss/total": 0.25, "surfels": 2048.0})
     module = SimpleNamespace()
     assert bar.get_metrics(trainer, module) == {"step": 120, "loss": 0.25, "surfels": 2048}
-    module.progress_mre = 3.14159
+    evaluation.latest_mre = 3.14159
     assert bar.get_metrics(trainer, module)["mre"] == "3.142"

@@ -11,6 +11,9 @@ import numpy as np
 import pytest
 import torch
 
+from moomins.build import build_system
+from moomins.configs.callbacks import DensityConfig, RemovalConfig
+from moomins.configs.model import ModelConfig
 from moomins.datamodules.multi_instance import InstanceDropoutDataset
 from moomins.datamodules.readers import load_scene
 from moomins.geometry import random_rotations_exact_angle, rotation_angle_deg
@@ -19,9 +22,10 @@ from moomins.masking import masked_render
 from moomins.models.illumination import Illumination
 from moomins.models.initialisers import sphere_surfels
 from moomins.models.poses import InstancePoses
-from moomins.models.system import MooMInsSystem, SystemConfig
-from moomins.pipeline import build_system, train_scene
+from moomins.models.system import MooMInsSystem
+from moomins.pipeline import train_scene
 from moomins.registry import INITIALISERS
+from moomins.schedule import Schedule
 from tests.conftest import compose_config
 
 BACKEND = "torch"
@@ -38,11 +42,13 @@ def test_gradients_reach_surfels_poses_and_light_only(tiny_die_scene_dir: Path) 
     cfg = _cfg(tiny_die_scene_dir, 10)
     scene = load_scene(cfg.data)
     system = build_system(cfg, scene, INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
-    item = InstanceDropoutDataset(scene, 10, instance_dropout=0.0)[0]
-    rendered = system.render(item["kept_index"], dropout=True, diffuse_only=False)
-    out = rendered["raster"]
-    estimate = masked_render(rendered["c_pre"], out.alpha, item["m_diff_kept"], item["m_v_drop"], item["background"])
-    photometric_loss(estimate, item["target"]).backward()
+    item = InstanceDropoutDataset(scene, steps=10, instance_dropout=0.0, background="random", seed=0,
+                                  mask_band_px=0)[0]
+    rendered = system.render(item.kept_index, dropout=True, diffuse_only=False)
+    out = rendered.raster
+    estimate = masked_render(rendered.c_pre, out.alpha, item.m_diff_kept, item.m_v_drop, item.background)
+    assert torch.equal(item.render(rendered.c_pre, out.alpha), estimate)  # the targets' own masked render
+    photometric_loss(estimate, item.target, 0.2).backward()
     for name, p in system.surfels.params.items():
         assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
     assert float(system.poses.rot6d.grad.abs().sum()) > 0 and float(system.poses.trans.grad.abs().sum()) > 0
@@ -52,7 +58,7 @@ def test_gradients_reach_surfels_poses_and_light_only(tiny_die_scene_dir: Path) 
     # parameters at all.
     learnable = {id(p) for p in list(system.surfels.parameters()) + list(system.poses.parameters()) + light}
     assert all(id(p) in learnable for p in system.parameters() if p.grad is not None)
-    assert not system.K.requires_grad and rendered["scene"].means.grad_fn is not None
+    assert not system.K.requires_grad and rendered.scene.means.grad_fn is not None
 
 
 def _events(run_dir: Path, tag: str) -> list[float]:
@@ -108,18 +114,21 @@ def test_single_instance_pose_recovers_from_five_degrees() -> None:
     t_gt = torch.tensor([[0.0, 0.0, 200.0]])
     light = Illumination(use_far=False, use_near=False)
 
+    config = ModelConfig(gaussian_dropout=0.0)
+    schedule = Schedule.build(config, DensityConfig(mode="off"), RemovalConfig(enabled=False), 200, 0.0)
+
     def make(R: torch.Tensor) -> MooMInsSystem:
         return MooMInsSystem(surfels, InstancePoses(R, t_gt.clone()), light, K, 96, 96,
-                             rasterizer=BACKEND, config=SystemConfig(gaussian_dropout=0.0))
+                             config=config, schedule=schedule, rasterizer=BACKEND, seed=0)
 
     with torch.no_grad():
-        target = make(R_gt).render(torch.tensor([0]))["c_pre"]
+        target = make(R_gt).render(torch.tensor([0])).c_pre
     R0 = random_rotations_exact_angle(1, 5.0, generator=torch.Generator().manual_seed(4)).float() @ R_gt
     system = make(R0)
     optimizer = torch.optim.Adam([system.poses.rot6d, system.poses.trans], lr=3e-3)
     for step in range(200):
         optimizer.zero_grad()
-        photometric_loss(system.render(torch.tensor([0]))["c_pre"], target).backward()
+        photometric_loss(system.render(torch.tensor([0])).c_pre, target, 0.2).backward()
         optimizer.step()
         R, _ = system.poses.matrices()
         error = float(rotation_angle_deg(R[0].detach().double().T @ R_gt[0].double()))
@@ -135,11 +144,11 @@ def test_the_staged_schedule_moves_only_what_each_phase_allows(tiny_die_scene_di
     system = build_system(cfg, scene, INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
     optimizer = system.configure_optimizers()
     system.optimizer_torch = lambda: optimizer  # no Trainer here: the schedule is plain arithmetic
-    assert (system.config.blur_until_step, system.config.shape_start_step) == (10, 60)
-    assert system.config.blur_start_px > 0 and system.coarse_end_hooks  # the albedo is re-painted
+    assert (system.schedule.blur_until_step, system.schedule.shape_start_step) == (10, 60)
+    assert system.schedule.blur_start_px > 0 and system.painter is not None  # the albedo is re-painted
 
     def rates(step: int) -> dict[str, float]:
-        system._apply_lr_schedule(step)
+        system.apply_learning_rates(system.schedule.phase(step))
         return {g["name"]: g["lr"] for g in optimizer.param_groups}
 
     coarse, posing, joint = rates(5), rates(30), rates(80)
@@ -154,35 +163,22 @@ def test_the_staged_schedule_moves_only_what_each_phase_allows(tiny_die_scene_di
                          INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
     plain_optimizer = plain.configure_optimizers()
     plain.optimizer_torch = lambda: plain_optimizer
-    plain._apply_lr_schedule(0)
+    plain.apply_learning_rates(plain.schedule.phase(0))
     assert all(g["lr"] > 0 for g in plain_optimizer.param_groups)
 
 
-def test_hull_geometry_replaces_the_sphere_when_the_coarse_phase_ends(tiny_die_scene_dir: Path) -> None:
-    """model.surfels.geometry=hull: the hook carves the masks through the current poses, swaps in
-    surfels on the hull (optimizer state aligned) and paints them from the photo."""
-    from moomins.models.optim_ops import check_aligned
-
-    cfg = _cfg(tiny_die_scene_dir, 100, "model=staged", "model.surfels.geometry=hull",
-               "model.surfels.hull_resolution=32", "init.rot_deg=0", "init.trans=0")
+def test_the_check_render_uses_no_dropout(tiny_die_scene_dir: Path) -> None:
+    """Instance removal and image logging compare the photo with a render without Gaussian
+    dropout: it draws nothing from the dropout generator and equals render(dropout=False)."""
+    cfg = _cfg(tiny_die_scene_dir, 10)
     scene = load_scene(cfg.data)
     system = build_system(cfg, scene, INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
-    optimizer = system.configure_optimizers()
-    system.optimizer_torch = lambda: optimizer
-    before = system.surfels.params["means"].detach().clone()
-    assert len(system.coarse_end_hooks) == 2  # carve, then paint
-    for hook in system.coarse_end_hooks:
-        hook(system)
-    check_aligned(system.surfels, optimizer)
-    after = system.surfels.activated()
-    assert system.surfels.n == 400 and not torch.equal(after.means, before)
-    # from exact poses the hull is around the die: at its circumradius, give or take the
-    # tiny scene's pixels (one is ~2.5 % of the die) and the 32^3 grid
-    radius = 0.5 * float(scene.diameter)
-    distance = after.means.norm(dim=-1)
-    assert 0.75 * radius < float(distance.median()) < 1.1 * radius and float(distance.max()) < 1.3 * radius
-    assert float(after.opacities.mean()) == pytest.approx(0.5, abs=1e-4)
-    assert float((after.albedo - 0.2).abs().max()) > 0.05  # painted, not the constant
+    before = system._dropout_generator.get_state()
+    c_pre, raster = system.check_render(torch.arange(scene.J), step=5)
+    assert torch.equal(system._dropout_generator.get_state(), before)
+    with torch.no_grad():
+        plain = system.render(torch.arange(scene.J), dropout=False, diffuse_only=system.schedule.phase(5).diffuse_only)
+    assert torch.equal(c_pre, plain.c_pre) and torch.equal(raster.alpha, plain.raster.alpha)
 
 
 def test_a_run_resumes_from_its_checkpoint_after_the_surfels_grew(tiny_die_scene_dir: Path, tmp_path: Path) -> None:
@@ -204,8 +200,9 @@ def test_a_run_resumes_from_its_checkpoint_after_the_surfels_grew(tiny_die_scene
     # the resumed data stream continues at step 30 (item k is step k's draw)
     from moomins.datamodules.multi_instance import MultiInstanceDataModule
 
-    module = MultiInstanceDataModule(scene, steps=36)
+    module = MultiInstanceDataModule(scene, steps=36, instance_dropout=0.6, background="random", seed=0,
+                                     mask_band_px=0)
     module.trainer = types.SimpleNamespace(global_step=30)
-    assert [int(item["step"]) for item in module.train_dataloader()] == list(range(30, 36))
+    assert [int(item.step) for item in module.train_dataloader()] == list(range(30, 36))
     with pytest.raises(Exception, match="no such checkpoint"):
         train_scene(_cfg(tiny_die_scene_dir, 36, *common, "ckpt_path=/nonexistent.ckpt"), scene, tmp_path / "bad")

@@ -1,8 +1,8 @@
-"""A stand-in for MooMInsSystem with exactly what the callbacks use (no shading, no losses)."""
+"""A stand-in for MooMInsSystem with exactly what the strategies are given (no shading, no losses)."""
 
 from __future__ import annotations
 
-from typing import Any, Optional
+from typing import Optional
 
 import torch
 from torch import Tensor
@@ -36,15 +36,10 @@ class FakeSystem:
         self.width, self.height = width, height
         self.extent = float(extent if extent is not None else surfels.radius())
         self.near, self.far = 0.01, 100.0
-        self.global_step = 0
-        self.last_render: dict[str, Any] = {}
         groups = [{"name": name, "params": [surfels.params[name]], "lr": 1e-3} for name in PARAMETER_NAMES]
         groups.append({"name": "pose_rotation", "params": [self.poses.rot6d], "lr": 1e-3})
         groups.append({"name": "pose_translation", "params": [self.poses.trans], "lr": 1e-3})
         self.optimizer = torch.optim.Adam(groups, eps=1e-15)
-
-    def surfel_optimizer(self) -> torch.optim.Optimizer:
-        return self.optimizer
 
     def compose(self, kept_index: Tensor, dropout: bool = False) -> ComposedScene:
         R, t = self.poses.matrices()

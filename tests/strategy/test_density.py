@@ -4,26 +4,28 @@ constructed gradient pattern, Adam state alignment, opacity reset, schedule and 
 from __future__ import annotations
 
 import math
-import types
 
 import pytest
 import torch
 
-from moomins.callbacks.density import (
-    DensityConfig,
-    DensityControl,
-    DensityState,
-    accumulate,
-    densify_and_prune,
-    mean_gradient,
-    scaled_schedule,
-    screen_radii,
-)
+from moomins.configs.callbacks import DensityConfig, RemovalConfig
+from moomins.configs.model import ModelConfig
 from moomins.errors import ConfigError
+from moomins.geometry import quaternion_to_matrix
 from moomins.models import optim_ops
 from moomins.models.compose import compose_instances
-from moomins.rasterizers.projection import quaternion_to_matrix
-from tests.callbacks.fakes import FakeSystem, camera, make_surfels
+from moomins.schedule import Schedule, scaled_density_steps
+from moomins.strategy.density import (
+    DensityState,
+    DensityStrategy,
+    RenderInfo,
+    accumulate,
+    canonical_screen_radii,
+    densify_and_prune,
+    mean_gradient,
+    screen_radii,
+)
+from tests.strategy.fakes import FakeSystem, camera, make_surfels
 
 TAU = 0.0002
 
@@ -78,6 +80,24 @@ def test_a_surfel_rendered_by_three_instances_counts_three_in_one_step() -> None
     assert torch.allclose(state.grad_sum, norms[:3].sum()[None])
 
 
+def _densify(system: FakeSystem, state: DensityState, config: DensityConfig, prune_big: bool):  # noqa: ANN202
+    """densify_and_prune on the fake system, screen radii over its two instances."""
+    return densify_and_prune(system.surfels, system.optimizer, state, config, system.extent, prune_big,
+                             lambda: canonical_screen_radii(system.compose(torch.arange(system.poses.J)),
+                                                            system.surfels.n, system.K))
+
+
+def _schedule(adc: DensityConfig, max_steps: int, shape_start_fraction: float = 0.0) -> Schedule:
+    model = ModelConfig(shape_start_fraction=shape_start_fraction)
+    return Schedule.build(model, adc, RemovalConfig(enabled=False), max_steps, object_px=0.0)
+
+
+def _info(system: FakeSystem, means2d: torch.Tensor) -> RenderInfo:
+    """The info of a render of both instances whose means2d gradient is ``means2d.grad``."""
+    return RenderInfo(means2d, torch.ones(means2d.shape[0], dtype=torch.bool),
+                      torch.arange(system.surfels.n).repeat(2), system.surfels.n, system.K, 64, 64)
+
+
 def _pattern_system() -> tuple[FakeSystem, DensityState]:
     """Eight surfels with a constructed gradient pattern (ids = rows):
 
@@ -101,7 +121,7 @@ def _pattern_system() -> tuple[FakeSystem, DensityState]:
     grad = torch.stack([per_copy, torch.zeros(8)], dim=-1).repeat(2, 1)
     visible = torch.ones(16, dtype=torch.bool)
     visible[[5, 13]] = False
-    state = DensityState.zeros(8)
+    state = DensityState.zeros(8, generator=torch.Generator().manual_seed(0))
     accumulate(state, grad, visible, torch.arange(8).repeat(2), "multi_instance")
     return system, state
 
@@ -121,8 +141,8 @@ def test_densify_clones_splits_prunes_exactly_the_constructed_surfels_and_keeps_
     _adam_step_with_row_gradients(system)
     before = {name: p.detach().clone() for name, p in system.surfels.params.items()}
     config = DensityConfig(grad_threshold=TAU)
-    counts = densify_and_prune(system, state, config, prune_big=False, generator=torch.Generator().manual_seed(0))
-    assert counts == {"cloned": 1, "split": 1, "pruned": 1, "surfels": 9}
+    counts = _densify(system, state, config, prune_big=False)
+    assert vars(counts) == {"cloned": 1, "split": 1, "pruned": 1, "surfels": 9}
     ids = system.surfels.params["albedo"].detach()[:, 0].round().long().tolist()
     # kept originals (1 split away, 3 pruned), then the clone of 0, then the two children of 1.
     assert ids == [0, 2, 4, 5, 6, 7, 0, 1, 1]
@@ -159,11 +179,10 @@ def test_size_pruning_after_the_first_reset_removes_world_and_screen_giants() ->
     system, state = _pattern_system()
     radii = screen_radii(*(lambda s: (s.means, s.quats, s.scales))(system.compose(torch.arange(2))), system.K)
     assert radii.shape == (16,)
-    counts = densify_and_prune(system, state, DensityConfig(grad_threshold=TAU), prune_big=True,
-                               generator=torch.Generator().manual_seed(0))
+    counts = _densify(system, state, DensityConfig(grad_threshold=TAU), prune_big=True)
     ids = system.surfels.params["albedo"].detach()[:, 0].round().long().tolist()
     assert ids == [0, 2, 4, 5, 0, 1, 1]  # 6 (world size) and 7 (screen radius) pruned too
-    assert counts["pruned"] == 3
+    assert counts.pruned == 3
 
 
 def test_screen_radius_matches_a_fronto_parallel_disc() -> None:
@@ -178,46 +197,47 @@ def test_screen_radius_matches_a_fronto_parallel_disc() -> None:
 
 def test_max_surfels_caps_growth_keeping_the_largest_gradients() -> None:
     system, state = _pattern_system()
-    counts = densify_and_prune(system, state, DensityConfig(grad_threshold=TAU, max_surfels=9),
-                               generator=torch.Generator().manual_seed(0), prune_big=False)
+    counts = _densify(system, state, DensityConfig(grad_threshold=TAU, max_surfels=9), prune_big=False)
     # Budget 1: of the candidates 0 and 1 (same gradient), the argsort keeps one; 5 is invisible.
-    assert counts["cloned"] + counts["split"] == 1
+    assert counts.cloned + counts.split == 1
     full_system, full_state = _pattern_system()
-    counts = densify_and_prune(full_system, full_state, DensityConfig(grad_threshold=TAU, max_surfels=8),
-                               generator=torch.Generator().manual_seed(0), prune_big=False)
-    assert counts["cloned"] + counts["split"] == 0 and counts["surfels"] == 7
+    counts = _densify(full_system, full_state, DensityConfig(grad_threshold=TAU, max_surfels=8), prune_big=False)
+    assert counts.cloned + counts.split == 0 and counts.surfels == 7
 
 
 def test_schedule_scales_with_the_run_and_keeps_a_minimum_interval() -> None:
-    full = scaled_schedule(DensityConfig(), 30000)
+    full = scaled_density_steps(DensityConfig(), 30000, ModelConfig())
     assert (full.densify_from, full.densify_until, full.densify_every, full.reset_every) == (500, 15000, 100, 3000)
-    short = scaled_schedule(DensityConfig(), 3000)
+    short = scaled_density_steps(DensityConfig(), 3000, ModelConfig())
     assert (short.densify_from, short.densify_until, short.densify_every, short.reset_every) == (50, 1500, 10, 300)
-    tiny = scaled_schedule(DensityConfig(), 300)
+    tiny = scaled_density_steps(DensityConfig(), 300, ModelConfig())
     assert tiny.densify_every == 10 and tiny.densify_from == 5
     # The reset needs ~100 absolute steps to recover (the opacity lr is per step): never < 200.
     assert tiny.reset_every == 200 and tiny.reset_pause == 100
     assert [full.paused(k) for k in (3000, 3001, 3099, 3100, 15000 + 50)] == [False, True, True, False, False]
 
 
-def test_callback_resets_opacity_on_schedule_and_zeroes_its_moments() -> None:
+def test_strategy_resets_opacity_on_schedule_and_zeroes_its_moments() -> None:
     means = torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0]])
     surfels = make_surfels(means, torch.full((3, 2), 0.02), torch.tensor([0.9, 0.5, 0.005]))
     R, t = _identity_poses(2)
     system = FakeSystem(surfels, R, t, camera(), extent=1.0)
-    callback = DensityControl(DensityConfig(prune_opacity=0.0), max_steps=3000)  # (50, 1500, 10, 300)
+    config = DensityConfig(prune_opacity=0.0)
+    schedule = _schedule(config, max_steps=3000)  # (50, 1500, 10, 300)
+    strategy = DensityStrategy(config, seed=0)
+    state = strategy.initialize_state(system.surfels.n)
     resets_seen, densify_steps = [], []
     for step in range(1, 701):
         _adam_step_with_row_gradients(system)
         means2d = torch.zeros(6, 2, requires_grad=True)
         means2d.grad = torch.full((6, 2), 1e-5)  # below tau: no growth
-        system.last_render = {"means2d": means2d, "visible": torch.ones(6, dtype=torch.bool),
-                              "canonical_index": torch.arange(3).repeat(2), "n_canonical": system.surfels.n}
         before = torch.sigmoid(system.surfels.params["opacity_logits"].detach().clone())
-        events = callback.after_step(system, step)
-        if "surfels" in events:
+        change = strategy.step_post_backward(system.surfels, system.optimizer, state, schedule.events(step),
+                                             _info(system, means2d), system.extent,
+                                             lambda: system.compose(torch.arange(2)))
+        if change.densification is not None:
             densify_steps.append(step)
-        if events.get("opacity_reset"):
+        if change.opacity_reset:
             resets_seen.append(step)
             opacity = torch.sigmoid(system.surfels.params["opacity_logits"].detach())
             assert bool((opacity <= 0.01 + 1e-6).all()) and (step != 300 or float(before.max()) > 0.5)
@@ -226,39 +246,71 @@ def test_callback_resets_opacity_on_schedule_and_zeroes_its_moments() -> None:
             assert float(moments["exp_avg"].abs().sum()) == 0.0 and float(moments["exp_avg_sq"].abs().sum()) == 0.0
             # the other groups' moments are untouched
             assert float(system.optimizer.state[system.surfels.params["means"]]["exp_avg"].abs().sum()) > 0
-    assert resets_seen == [300, 600] and callback.state.resets == 2
+    assert resets_seen == [300, 600] and state.resets == 2
     # Densification pauses for 100 steps after each reset (the reset step densifies first).
     assert densify_steps == list(range(60, 301, 10)) + list(range(400, 601, 10)) + [700]
     assert system.surfels.n == 3
     # After densify_until nothing more happens.
-    assert callback.after_step(system, 1500) == {}
+    means2d = torch.zeros(6, 2, requires_grad=True)
+    means2d.grad = torch.full((6, 2), 1e-5)
+    assert strategy.step_post_backward(system.surfels, system.optimizer, state, schedule.events(1500),
+                                       _info(system, means2d), system.extent,
+                                       lambda: system.compose(torch.arange(2))).scalars() == {}
 
 
 def test_off_mode_and_bad_config() -> None:
-    means = torch.zeros(2, 3)
-    surfels = make_surfels(means, torch.full((2, 2), 0.02), torch.full((2,), 0.5))
-    system = FakeSystem(surfels, *_identity_poses(1), camera(), extent=1.0)
-    assert DensityControl(DensityConfig(mode="off"), 3000).after_step(system, 60) == {}
+    events = _schedule(DensityConfig(mode="off"), 3000).events(60)
+    assert not (events.gather or events.densify or events.opacity_reset)
     with pytest.raises(ConfigError):
-        DensityControl(DensityConfig(mode="bogus"), 3000)
+        DensityStrategy(DensityConfig(mode="bogus"), seed=0)
 
 
 def test_the_clock_starts_when_the_model_releases_the_shape() -> None:
     means = torch.tensor([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.0, 0.1, 0.0]])
     surfels = make_surfels(means, torch.full((3, 2), 0.02), torch.tensor([0.9, 0.5, 0.6]))
     system = FakeSystem(surfels, *_identity_poses(2), camera(), extent=1.0)
-    system.config = types.SimpleNamespace(shape_start_step=400)
-    callback = DensityControl(DensityConfig(prune_opacity=0.0), max_steps=3000)  # (50, 1500, 10, 300)
+    config = DensityConfig(prune_opacity=0.0)
+    # shape released at step 400 of 3400: ADC's 3000 steps are scaled to (50, 1500, 10, 300)
+    schedule = _schedule(config, max_steps=3400, shape_start_fraction=400 / 3400)
+    assert schedule.shape_start_step == 400
+    strategy = DensityStrategy(config, seed=0)
+    state = strategy.initialize_state(system.surfels.n)
     resets = []
     for step in range(1, 1101):
         _adam_step_with_row_gradients(system)
         means2d = torch.zeros(6, 2, requires_grad=True)
         means2d.grad = torch.full((6, 2), 1e-5)
-        system.last_render = {"means2d": means2d, "visible": torch.ones(6, dtype=torch.bool),
-                              "canonical_index": torch.arange(3).repeat(2), "n_canonical": system.surfels.n}
-        events = callback.after_step(system, step)
+        change = strategy.step_post_backward(system.surfels, system.optimizer, state, schedule.events(step),
+                                             _info(system, means2d), system.extent,
+                                             lambda: system.compose(torch.arange(2)))
         if step < 400:
-            assert events == {}
-        if events.get("opacity_reset"):
+            assert change.scalars() == {}
+        if change.opacity_reset:
             resets.append(step)
     assert resets == [700, 1000]
+
+
+def test_the_state_round_trips_through_a_checkpoint_dict() -> None:
+    state = DensityStrategy(DensityConfig(), seed=3).initialize_state(4)
+    state.grad_sum += 1.0
+    state.resets, state.densifications = 2, 5
+    torch.randn(3, generator=state.generator)
+    again = DensityState.from_dict(state.to_dict())
+    assert torch.equal(again.grad_sum, state.grad_sum) and (again.resets, again.densifications) == (2, 5)
+    # the split children's generator continues where it was
+    assert torch.equal(torch.randn(4, generator=again.generator), torch.randn(4, generator=state.generator))
+
+
+def test_render_info_is_checked_before_it_is_read() -> None:
+    from moomins.strategy.density import _check_info
+
+    means2d = torch.zeros(6, 2, requires_grad=True)
+    info = RenderInfo(means2d, torch.ones(6, dtype=torch.bool), torch.arange(3).repeat(2), 3, camera(), 64, 64)
+    assert _check_info(info, 3) is False  # no backward yet: nothing to gather
+    means2d.grad = torch.zeros(6, 2)
+    assert _check_info(info, 3) is True
+    with pytest.raises(AssertionError, match="canonical surfels"):
+        _check_info(info, 4)
+    with pytest.raises(AssertionError, match="visible"):
+        _check_info(RenderInfo(means2d, torch.ones(5, dtype=torch.bool), torch.arange(3).repeat(2), 3, camera(),
+                               64, 64), 3)

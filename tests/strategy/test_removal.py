@@ -5,16 +5,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from moomins.callbacks.instance_removal import (
-    InstanceRemoval,
-    RemovalConfig,
-    per_instance_errors,
-    removal_config,
-    removal_steps,
-    robust_sigma,
-    select_removals,
-)
+from moomins.configs.callbacks import RemovalConfig
+from moomins.configs.store import to_schema
 from moomins.models.poses import InstancePoses
+from moomins.schedule import removal_steps
+from moomins.strategy.removal import RemovalState, RemovalStrategy, per_instance_errors, robust_sigma, select_removals
 
 
 def test_robust_sigma_is_median_over_0_6745() -> None:
@@ -26,7 +21,8 @@ def test_select_removes_exactly_the_outliers_worst_first() -> None:
     errors = np.full(20, 0.1)
     errors[:10] = 0.09
     errors[[3, 11, 17]] = [0.5, 0.31, 0.29]  # 0.29 is just under the threshold
-    decision = select_removals(errors, np.ones(20, bool), n_total=20, n_removed=0)
+    decision = select_removals(errors, np.ones(20, bool), n_total=20, n_removed=0, threshold_sigma=2.0,
+                               max_fraction=0.2)
     assert abs(decision.sigma_r - np.median(errors) / 0.6745) < 1e-12
     assert decision.outliers == [3, 11]
     assert decision.removed == [3, 11]
@@ -35,14 +31,16 @@ def test_select_removes_exactly_the_outliers_worst_first() -> None:
 def test_cap_limits_removal_to_twenty_percent_of_all_instances() -> None:
     errors = np.full(10, 0.1)
     errors[[1, 4, 7]] = [0.9, 0.7, 0.8]
-    decision = select_removals(errors, np.ones(10, bool), n_total=10, n_removed=0)
+    decision = select_removals(errors, np.ones(10, bool), n_total=10, n_removed=0, threshold_sigma=2.0,
+                               max_fraction=0.2)
     assert decision.outliers == [1, 7, 4] and decision.removed == [1, 7]  # cap: 2 of 10, the worst
     # Already 2 removed: nothing more may go.
-    assert select_removals(errors, np.ones(10, bool), n_total=10, n_removed=2).removed == []
+    assert select_removals(errors, np.ones(10, bool), n_total=10, n_removed=2, threshold_sigma=2.0,
+                           max_fraction=0.2).removed == []
     # Inactive (removed) instances are not candidates and do not shift sigma_r.
     candidates = np.ones(10, bool)
     candidates[1] = False
-    decision = select_removals(errors, candidates, n_total=10, n_removed=1)
+    decision = select_removals(errors, candidates, n_total=10, n_removed=1, threshold_sigma=2.0, max_fraction=0.2)
     assert decision.removed == [7]
 
 
@@ -63,7 +61,7 @@ class _Holder:
         self.poses = InstancePoses(torch.eye(3).repeat(J, 1, 1), torch.tensor([[0.0, 0.0, 1.0]]).repeat(J, 1))
 
 
-def test_callback_removes_permanently_records_errors_and_respects_the_cap_over_checks() -> None:
+def test_strategy_removes_permanently_records_errors_and_respects_the_cap_over_checks() -> None:
     J = 10
     calls: list[torch.Tensor] = []
     scripted = [
@@ -72,45 +70,49 @@ def test_callback_removes_permanently_records_errors_and_respects_the_cap_over_c
         torch.tensor([0.1, 0.1, 0.1, 0.9, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1]),  # cap reached: none
     ]
 
-    def error_fn(system: _Holder, active: torch.Tensor) -> torch.Tensor:
+    def errors_of(active: torch.Tensor) -> torch.Tensor:
         calls.append(active.clone())
         e = scripted[len(calls) - 1].clone()
         e[~active] = float("nan")  # only active instances are rendered
         return e
 
     empty = np.zeros((J, 4, 4), bool)
-    callback = InstanceRemoval(RemovalConfig(at_fractions=(0.5, 0.7, 0.9)), max_steps=100,
-                               image=np.zeros((4, 4, 1)), visible=empty, amodal=empty, error_fn=error_fn)
-    assert callback.check_steps == {50, 70, 90}
+    config = RemovalConfig(at_fractions=[0.5, 0.7, 0.9])
+    strategy = RemovalStrategy(config, image=np.zeros((4, 4, 1)), visible=empty, amodal=empty)
+    state = strategy.initialize_state()
+    assert set(removal_steps(config, 100)) == {50, 70, 90}
     system = _Holder(J)
     for step in range(1, 101):
-        if callback.due(step):
-            callback.check(system, step)
+        if step in removal_steps(config, 100):
+            strategy.step_post_backward(system.poses, state, step, errors_of(system.poses.active.clone()))
     assert len(calls) == 3
     assert system.poses.active.tolist() == [True, False, True, True, False, True, True, True, True, True]
-    assert callback.removed == [1, 4]
+    assert state.removed == [1, 4]
     assert not bool(calls[1][1]) and not bool(calls[2][4])  # removed ones are never rendered again
-    errors = system.removal_errors
+    errors = state.errors
     assert errors.shape == (J,) and abs(errors[1] - 0.9) < 1e-6 and abs(errors[4] - 0.8) < 1e-6
     assert abs(errors[3] - 0.9) < 1e-6 and abs(errors[0] - 0.1) < 1e-6
-    assert [len(d.removed) for _, d in callback.decisions] == [1, 1, 0]
+    assert [len(d.removed) for _, d in state.decisions] == [1, 1, 0]
+    # the state survives a checkpoint (plain numbers only)
+    again = RemovalState.from_dict(state.to_dict())
+    assert again.removed == [1, 4] and np.array_equal(again.errors, errors, equal_nan=True)
+    assert [d.removed for _, d in again.decisions] == [d.removed for _, d in state.decisions]
 
 
 def test_config_and_steps() -> None:
-    cfg = removal_config({"at_fractions": [0.5, 1.0], "steps": [7], "threshold_sigma": 3})
-    assert removal_steps(cfg, 200) == {7, 100, 200} and cfg.threshold_sigma == 3
+    cfg = to_schema({"at_fractions": [0.5, 1.0], "steps": [7], "threshold_sigma": 3}, RemovalConfig,
+                    "callbacks.instance_removal")
+    assert set(removal_steps(cfg, 200)) == {7, 100, 200} and cfg.threshold_sigma == 3
     try:
-        removal_config({"treshold": 2})
+        to_schema({"treshold": 2}, RemovalConfig, "callbacks.instance_removal")
     except Exception as error:  # noqa: BLE001
         assert "unknown keys" in str(error)
     else:
         raise AssertionError("an unknown key must be rejected")
 
 
-def test_render_errors_masks_like_training_and_evaluates_active_instances_only() -> None:
+def test_instance_errors_mask_like_training_and_evaluate_active_instances_only() -> None:
     from types import SimpleNamespace
-
-    from moomins.callbacks.instance_removal import render_errors
 
     H = W = 8
     image = torch.full((H, W, 1), 0.5)
@@ -122,22 +124,14 @@ def test_render_errors_masks_like_training_and_evaluates_active_instances_only()
     c_pre = torch.full((H, W, 1), 0.5)
     c_pre[:4, 4:] = 0.9  # instance 1 rendered wrongly (L1 0.4)
     alpha = torch.ones(H, W, 1)
+    rendered: list[torch.Tensor] = []
 
-    class Renders:
-        K = torch.eye(3)
-        global_step = 0
-        config = SimpleNamespace(diffuse_warmup_steps=0)
+    def render(kept_index: torch.Tensor):  # noqa: ANN202
+        rendered.append(kept_index)
+        return c_pre, SimpleNamespace(alpha=alpha)
 
-        def __init__(self) -> None:
-            self.kept = None
-
-        def render(self, kept_index: torch.Tensor, dropout: bool = False, diffuse_only: bool = False) -> dict:
-            assert dropout is False
-            self.kept = kept_index
-            return {"c_pre": c_pre, "raster": SimpleNamespace(alpha=alpha)}
-
-    system = Renders()
+    strategy = RemovalStrategy(RemovalConfig(), image.numpy(), visible.numpy(), amodal.numpy())
     active = torch.tensor([True, True, False])
-    errors = render_errors(system, image, visible, amodal, active)
-    assert system.kept.tolist() == [0, 1]
+    errors = strategy.instance_errors(render, active)
+    assert rendered[0].tolist() == [0, 1]
     assert torch.allclose(errors[:2], torch.tensor([0.0, 0.4]), atol=1e-6) and torch.isnan(errors[2])

@@ -1,0 +1,14 @@
+"""What the training step does to the model between optimizer steps, as strategies with explicit state.
+
+gsplat's ``strategy/default.py`` is the model: a strategy takes everything it touches as
+arguments, keeps its statistics in a typed state object (checkpointed by the system), and
+changes parameters and optimizer state only through :mod:`moomins.models.optim_ops`.
+
+| module | holds |
+| --- | --- |
+| ``density`` | multi-instance adaptive density control (Eq. tau_new): :class:`~moomins.strategy.density.DensityStrategy` |
+| ``removal`` | robust instance removal (Eq. robust median): :class:`~moomins.strategy.removal.RemovalStrategy` |
+
+The system calls them after every optimizer update in a fixed order (density control, then
+removal) on the events of :mod:`moomins.schedule`.
+"""

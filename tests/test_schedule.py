@@ -1,0 +1,95 @@
+"""The run's schedule: phases (blur, frozen groups, warm-up, loss terms, learning rates) and the
+events between steps, from one object that round-trips through a dict."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from moomins.configs.callbacks import DensityConfig, RemovalConfig
+from moomins.configs.model import CoarseToFineConfig, ModelConfig
+from moomins.errors import ConfigError
+from moomins.schedule import SHAPE_GROUPS, Schedule, exponential_lr
+
+
+def _staged(max_steps: int = 200) -> Schedule:
+    """The demo's staged model: blur with translations only for 10 %, shape held for 60 %."""
+    model = ModelConfig(coarse_to_fine=CoarseToFineConfig(until_fraction=0.1, translation_only=True),
+                        shape_start_fraction=0.6)
+    return Schedule.build(model, DensityConfig(), RemovalConfig(), max_steps, object_px=40.0)
+
+
+def test_the_paper_schedule_at_its_own_length() -> None:
+    schedule = Schedule.build(ModelConfig(coarse_to_fine=CoarseToFineConfig(sigma_rel=0.0)), DensityConfig(),
+                              RemovalConfig(), 30000, object_px=40.0)
+    first, late = schedule.phase(0), schedule.phase(7000)
+    assert first.blur_px == 0.0 and first.diffuse_only and not schedule.phase(700).diffuse_only
+    assert first.losses.photometric and first.losses.mask and not first.losses.normal and not first.losses.distortion
+    assert late.losses.normal and late.losses.distortion and not schedule.phase(6999).losses.normal
+    assert all(first.moves(g) for g in (*SHAPE_GROUPS, "albedo", "pose_rotation", "pose_translation", "light_cubemap"))
+    d = schedule.density
+    assert (d.offset, d.densify_from, d.densify_until, d.densify_every, d.reset_every) == (0, 500, 15000, 100, 3000)
+    assert schedule.removal_steps == (15000, 21000, 27000) and schedule.reinitialise_step == 0
+
+
+def test_a_short_staged_run_scales_every_step_count() -> None:
+    s = _staged(200)
+    # 2DGS's step counts x 200 / 30000; fractions of the run
+    assert (s.diffuse_until_step, s.loss_starts["normal"], s.loss_starts["distortion"]) == (5, 47, 20)
+    assert (s.blur_until_step, s.shape_start_step, s.reinitialise_step) == (20, 120, 20)
+    assert s.blur_start_px == pytest.approx(0.15 * 40.0)
+    coarse, posing, joint = s.phase(5), s.phase(60), s.phase(150)
+    assert coarse.blur_px == pytest.approx(6.0 * (1 - 5 / 20)) and posing.blur_px == 0.0
+    assert coarse.moves("pose_translation") and not any(coarse.moves(g) for g in ("pose_rotation", "albedo", "means"))
+    assert posing.moves("albedo") and posing.moves("pose_rotation") and not any(posing.moves(g) for g in SHAPE_GROUPS)
+    assert all(joint.moves(g) for g in SHAPE_GROUPS)
+    # ADC's clock starts at the shape release; its schedule is scaled to the 80 steps that remain
+    assert s.density.offset == 120 and s.density.densify_every == 10
+    assert s.removal_steps == (100, 140, 180)
+
+
+def test_events_between_steps() -> None:
+    s = _staged(200)
+    assert s.events(20).reinitialise and not s.events(0).reinitialise and not s.events(21).reinitialise
+    assert [k for k in range(201) if s.events(k).removal_check] == [100, 140, 180]
+    assert not s.events(119).gather and s.events(120).gather
+    densify = [k for k in range(201) if s.events(k).densify]
+    assert densify and densify[0] > 120 and all((k - 120) % s.density.densify_every == 0 for k in densify)
+    every = Schedule.build(ModelConfig(), DensityConfig(mode="off"), RemovalConfig(every_n_steps=7, at_fractions=[]),
+                           30, 40.0)
+    assert every.density is None and not any(every.events(k).gather for k in range(31))
+    assert [k for k in range(31) if every.events(k).removal_check] == [7, 14, 21, 28]
+    off = Schedule.build(ModelConfig(), DensityConfig(), RemovalConfig(enabled=False), 3000, 40.0)
+    assert not any(off.events(k).removal_check for k in range(3001))
+
+
+def test_learning_rates_decay_and_freeze() -> None:
+    s = _staged(200)
+    lr = ModelConfig().lr
+    assert s.learning_rate("pose_translation", s.phase(5), 0.5, 10.0) == exponential_lr(lr.pose_translation,
+                                                                                        lr.pose_translation_final, 5, 200)
+    assert s.learning_rate("albedo", s.phase(5), 0.5, 10.0) == 0.0  # the coarse phase
+    assert s.learning_rate("albedo", s.phase(60), 0.5, 10.0) == 0.5  # no decay: the initial rate
+    assert s.learning_rate("means", s.phase(60), 0.5, 10.0) == 0.0  # the shape is held
+    assert s.learning_rate("means", s.phase(200), 0.5, 10.0) == pytest.approx(lr.means_final * 10.0)
+    assert math.isclose(s.learning_rate("means", s.phase(120), 0.5, 10.0),
+                        math.exp(0.4 * math.log(lr.means * 10.0) + 0.6 * math.log(lr.means_final * 10.0)))
+
+
+def test_the_schedule_is_plain_data() -> None:
+    s = _staged(200)
+    again = Schedule.from_dict(json.loads(json.dumps(s.to_dict())))
+    assert again == s
+    assert [again.events(k) for k in range(201)] == [s.events(k) for k in range(201)]
+
+
+def test_schedule_scale_must_be_auto_or_a_number() -> None:
+    with pytest.raises(ConfigError, match="model.schedule_scale"):
+        Schedule.build(ModelConfig(schedule_scale="fast"), DensityConfig(), RemovalConfig(), 100, 40.0)
+    explicit = Schedule.build(ModelConfig(schedule_scale=0.1), DensityConfig(), RemovalConfig(), 100, 40.0)
+    # ADC follows the model's scale unless it has its own
+    assert explicit.diffuse_until_step == 70 and explicit.density.densify_from == 50
+    own = Schedule.build(ModelConfig(schedule_scale=0.1), DensityConfig(schedule_scale=0.01), RemovalConfig(), 100, 40.0)
+    assert own.density.densify_from == 5

@@ -212,7 +212,12 @@ class NearField(nn.Module):
         n = points.shape[0]
         k = self.sites_per_cell
         idx, weights = self.nearest_probes(points)  # (B, n)
-        a_bar = (weights * torch.sigmoid(self.blend_logits)[idx]).sum(0)
+        # index_select, not advanced indexing: the backward of ``x[idx]`` with repeated indices
+        # is an index_put_ with accumulate, which torch runs on CPU with atomic float adds in
+        # parallel, so its sums depend on thread timing (seen: runs of one seed differing under
+        # load). index_select's backward (index_add_) sums in a fixed order.
+        blend = torch.sigmoid(self.blend_logits).index_select(0, idx.reshape(-1)).view_as(idx)
+        a_bar = (weights * blend).sum(0)
         # The B-th probe has Wendland weight exactly 0 (q = 1, and dw/dq = 0 there), so it adds
         # neither value nor gradient: evaluate only the first B - 1 (all B in the degenerate
         # equal-weight case, which needs them and is rare).

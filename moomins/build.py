@@ -21,7 +21,7 @@ from moomins.callbacks import EvaluationCallback, ImageLogging, MeshEvaluator, M
 from moomins.configs.callbacks import CallbacksConfig
 from moomins.configs.model import ModelConfig, SurfelConfig
 from moomins.configs.store import to_schema
-from moomins.datamodules.multi_instance import MultiInstanceDataModule
+from moomins.datamodules.multi_instance import InstanceDropoutDataset, MultiInstanceDataModule
 from moomins.errors import ConfigError
 from moomins.init.base import Initialisation
 from moomins.models.compose import compose_instances
@@ -115,11 +115,11 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
 def build_datamodule(cfg: DictConfig, scene: MultiInstanceScene, system: MooMInsSystem) -> MultiInstanceDataModule:
     """One item per step of the system's schedule; removed instances are never kept again."""
     model = system.config
-    return MultiInstanceDataModule(
+    return MultiInstanceDataModule(InstanceDropoutDataset(
         scene, steps=system.schedule.max_steps, instance_dropout=model.instance_dropout,
         background=model.background, seed=int(cfg.seed), mask_band_px=model.mask_band_px,
         active=lambda: system.poses.active,
-    )
+    ))
 
 
 def build_callbacks(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path,

@@ -6,8 +6,6 @@ option at fault and what to do) and exits with a non-zero code, without a traceb
 
 from __future__ import annotations
 
-from typing import Any
-
 
 class MoominsError(Exception):
     """Base class of every user-facing error. ``exit_code`` is what the command line returns."""
@@ -21,15 +19,6 @@ class SceneError(MoominsError):
 
 class ConfigError(MoominsError):
     """A configuration value is invalid or names something that does not exist."""
-
-
-def reject_unknown_keys(where: str, values: Any, options: type, also_allowed: tuple[str, ...] = ()) -> None:
-    """ConfigError naming ``where`` when the mapping ``values`` has keys that are not fields of
-    the dataclass ``options`` (nor in ``also_allowed``); the message lists the known fields."""
-    known = set(options.__dataclass_fields__)
-    unknown = set(values) - known - set(also_allowed)
-    if unknown:
-        raise ConfigError(f"{where}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
 
 
 class UnknownNameError(ConfigError, KeyError):

@@ -101,27 +101,11 @@ class InstanceDropoutDataset(Dataset):
 
 
 class MultiInstanceDataModule(L.LightningDataModule):
-    """A LightningDataModule over ONE scene (batch size 1, no workers: items are cheap).
+    """A LightningDataModule over the items of ONE scene (batch size 1, no workers: items are cheap)."""
 
-    The keyword arguments are those of :class:`InstanceDropoutDataset`.
-    """
-
-    def __init__(
-        self,
-        scene: MultiInstanceScene,
-        *,
-        steps: int,
-        instance_dropout: float,
-        background: str,
-        seed: int,
-        mask_band_px: int,
-        active: Optional[Callable[[], Tensor]] = None,
-    ) -> None:
+    def __init__(self, dataset: InstanceDropoutDataset) -> None:
         super().__init__()
-        self.scene = scene
-        self.dataset = InstanceDropoutDataset(scene, steps=steps, instance_dropout=instance_dropout,
-                                              background=background, seed=seed, mask_band_px=mask_band_px,
-                                              active=active)
+        self.dataset = dataset
 
     def train_dataloader(self) -> DataLoader:
         # Item k is step k's draw (seeded by k): a run resumed at step s continues with item s

@@ -192,6 +192,9 @@ def test_a_run_resumes_from_its_checkpoint_after_the_surfels_grew(tiny_die_scene
     grown = json.loads((tmp_path / "first" / "metrics.json").read_text())
     assert grown["surfels"] > 400
     checkpoint = next((tmp_path / "first").rglob("*.ckpt"))
+    # density control's statistics and the dropout generator are in the checkpoint (plain values)
+    saved = torch.load(checkpoint, weights_only=True)["moomins"]
+    assert saved["density"]["densifications"] >= 1 and saved["dropout_generator"] is not None
     second = _cfg(tiny_die_scene_dir, 36, *common, f"ckpt_path='{checkpoint}'")
     train_scene(second, scene, tmp_path / "second")
     resumed = json.loads((tmp_path / "second" / "metrics.json").read_text())
@@ -200,9 +203,36 @@ def test_a_run_resumes_from_its_checkpoint_after_the_surfels_grew(tiny_die_scene
     # the resumed data stream continues at step 30 (item k is step k's draw)
     from moomins.datamodules.multi_instance import MultiInstanceDataModule
 
-    module = MultiInstanceDataModule(scene, steps=36, instance_dropout=0.6, background="random", seed=0,
-                                     mask_band_px=0)
+    module = MultiInstanceDataModule(InstanceDropoutDataset(scene, steps=36, instance_dropout=0.6,
+                                                            background="random", seed=0, mask_band_px=0))
     module.trainer = types.SimpleNamespace(global_step=30)
     assert [int(item.step) for item in module.train_dataloader()] == list(range(30, 36))
     with pytest.raises(Exception, match="no such checkpoint"):
         train_scene(_cfg(tiny_die_scene_dir, 36, *common, "ckpt_path=/nonexistent.ckpt"), scene, tmp_path / "bad")
+
+
+def test_the_strategies_state_and_the_dropout_generator_round_trip_through_a_checkpoint(
+        tiny_die_scene_dir: Path) -> None:
+    cfg = _cfg(tiny_die_scene_dir, 100)
+    scene = load_scene(cfg.data)
+
+    def fresh() -> MooMInsSystem:
+        return build_system(cfg, scene, INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
+
+    system = fresh()
+    system.density_state.grad_sum += 2.0
+    system.density_state.densifications = 3
+    system.removal_state.errors[1] = 0.25
+    system.removal_state.removed.append(1)
+    system.compose(torch.arange(scene.J), dropout=True)  # one dropout draw
+    checkpoint: dict = {}
+    system.on_save_checkpoint(checkpoint)
+    restored = fresh()
+    restored.on_load_checkpoint(checkpoint)
+    assert torch.equal(restored.density_state.grad_sum, system.density_state.grad_sum)
+    assert restored.density_state.densifications == 3
+    assert restored.removal_state.removed == [1] and restored.removal_state.errors[1] == 0.25
+    # the next Gaussian-dropout draw is the one the first system would make
+    a = system.compose(torch.arange(scene.J), dropout=True).canonical_index
+    b = restored.compose(torch.arange(scene.J), dropout=True).canonical_index
+    assert torch.equal(a, b) and not torch.equal(a, fresh().compose(torch.arange(scene.J), dropout=True).canonical_index)

@@ -58,7 +58,8 @@ def typical_instance_size_px(scene: MultiInstanceScene) -> float:
 
 
 def build_schedule(cfg: DictConfig, scene: MultiInstanceScene) -> Schedule:
-    """The run's schedule from ``model``, ``callbacks.adc``, ``callbacks.instance_removal`` and ``trainer.max_steps``."""
+    """The run's schedule from ``model``, ``callbacks.adc``, ``callbacks.instance_removal`` and
+    ``trainer.max_steps``."""
     callbacks = callbacks_config(cfg)
     return Schedule.build(model_config(cfg), callbacks.adc, callbacks.instance_removal,
                           int(cfg.trainer.max_steps), typical_instance_size_px(scene))

@@ -149,7 +149,8 @@ def _active(terms: dict, step: int, starts: dict) -> dict:
 def test_total_loss_weights_and_start_steps() -> None:
     assert vars(LossWeights()) == {"photometric": 1.0, "mask": 1.0, "normal": 0.05, "distortion": 1000.0}
     weights = vars(LossWeights())
-    terms = {k: torch.tensor(v) for k, v in {"photometric": 0.5, "mask": 0.25, "normal": 0.2, "distortion": 1e-4}.items()}
+    values = {"photometric": 0.5, "mask": 0.25, "normal": 0.2, "distortion": 1e-4}
+    terms = {k: torch.tensor(v) for k, v in values.items()}
     starts = {"normal": 100, "distortion": 50}
     loss, parts = total_loss(_active(terms, 10, starts), weights)
     assert float(loss) == pytest.approx(0.75)

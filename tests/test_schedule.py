@@ -68,8 +68,8 @@ def test_events_between_steps() -> None:
 def test_learning_rates_decay_and_freeze() -> None:
     s = _staged(200)
     lr = ModelConfig().lr
-    assert s.learning_rate("pose_translation", s.phase(5), 0.5, 10.0) == exponential_lr(lr.pose_translation,
-                                                                                        lr.pose_translation_final, 5, 200)
+    expected = exponential_lr(lr.pose_translation, lr.pose_translation_final, 5, 200)
+    assert s.learning_rate("pose_translation", s.phase(5), 0.5, 10.0) == expected
     assert s.learning_rate("albedo", s.phase(5), 0.5, 10.0) == 0.0  # the coarse phase
     assert s.learning_rate("albedo", s.phase(60), 0.5, 10.0) == 0.5  # no decay: the initial rate
     assert s.learning_rate("means", s.phase(60), 0.5, 10.0) == 0.0  # the shape is held
@@ -91,5 +91,6 @@ def test_schedule_scale_must_be_auto_or_a_number() -> None:
     explicit = Schedule.build(ModelConfig(schedule_scale=0.1), DensityConfig(), RemovalConfig(), 100, 40.0)
     # ADC follows the model's scale unless it has its own
     assert explicit.diffuse_until_step == 70 and explicit.density.densify_from == 50
-    own = Schedule.build(ModelConfig(schedule_scale=0.1), DensityConfig(schedule_scale=0.01), RemovalConfig(), 100, 40.0)
+    own = Schedule.build(ModelConfig(schedule_scale=0.1), DensityConfig(schedule_scale=0.01), RemovalConfig(),
+                         100, 40.0)
     assert own.density.densify_from == 5

@@ -104,7 +104,8 @@ class MeshEvaluator:
         out = MeshMeasurement(vertices=int(len(mesh.vertices)), faces=int(len(mesh.faces)), seconds=0.0)
         if self.gt_mesh is not None and len(mesh.faces) > 0:
             chamfer = self._chamfer(mesh, alignment, stage)
-            out.chamfer, out.chamfer_est_to_gt, out.chamfer_gt_to_est = chamfer.d_c, chamfer.est_to_gt, chamfer.gt_to_est
+            out.chamfer, out.chamfer_est_to_gt = chamfer.d_c, chamfer.est_to_gt
+            out.chamfer_gt_to_est = chamfer.gt_to_est
         out.seconds = time.perf_counter() - started
         log.info("mesh at %s: %d vertices, %d faces%s (%.1f s)", stage, out.vertices, out.faces,
                  f", d_c {out.chamfer:.4g}" if out.chamfer is not None else "", out.seconds)

@@ -67,7 +67,8 @@ class MeshEvalConfig:
     enabled: bool = True
     stages: list[str] = field(default_factory=lambda: ["init", "final"])  # mesh_init.ply, mesh.ply
     icp: bool = True  # refine the pose alignment by similarity ICP before d_c
-    icp_scale_range: list[float] = field(default_factory=lambda: [0.5, 2.0])  # reject an ICP whose scale leaves this range (x the start's)
+    # reject an ICP whose scale leaves this range (x the start's)
+    icp_scale_range: list[float] = field(default_factory=lambda: [0.5, 2.0])
     opaque_init: bool = True  # "init" mesh of the surfels made opaque (they start at opacity 0.1)
     mesh: MeshOptions = field(default_factory=MeshOptions)  # lengths relative to the object radius
 

@@ -52,7 +52,8 @@ class SyntheticDataConfig:
     obj_id: int = 1
     visib_fract_min: float = 0.0
     downscale: int = 1
-    options: dict[str, Any] = field(default_factory=dict)  # extra generator options (spp, camera distance, tilt, lighting)
+    # extra generator options (spp, camera distance, tilt, lighting)
+    options: dict[str, Any] = field(default_factory=dict)
 
 
 DATA_SCHEMAS: dict[str, type] = {"bop": BopDataConfig, "folder": FolderDataConfig, "synthetic": SyntheticDataConfig}

@@ -57,7 +57,8 @@ def parameter_group(optimizer: torch.optim.Optimizer, name: str) -> dict:
     for group in optimizer.param_groups:
         if group.get("name") == name:
             if len(group["params"]) != 1:
-                raise ValueError(f"parameter group {name!r} must hold exactly one parameter, holds {len(group['params'])}")
+                raise ValueError(f"parameter group {name!r} must hold exactly one parameter, "
+                                 f"holds {len(group['params'])}")
             return group
     raise KeyError(f"optimizer has no parameter group named {name!r}; groups: "
                    f"{[g.get('name') for g in optimizer.param_groups]}")

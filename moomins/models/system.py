@@ -130,8 +130,9 @@ class MooMInsSystem(L.LightningModule):
         scene = self.compose(kept_index, dropout)
         channels = scene.albedo.shape[1]
         features = torch.cat([scene.albedo, scene.roughness], dim=-1)
-        out = RasterInputs(scene.means, scene.quats, scene.scales, scene.opacities, features, self.K,
-                           self.width, self.height, background=None, near=self.near, far=self.far).render(self.rasterize)
+        inputs = RasterInputs(scene.means, scene.quats, scene.scales, scene.opacities, features, self.K,
+                              self.width, self.height, background=None, near=self.near, far=self.far)
+        out = inputs.render(self.rasterize)
         shaded = self.shader(
             albedo_pre=out.features[..., :channels],
             roughness_pre=out.features[..., channels:channels + 1],

@@ -6,8 +6,8 @@ changes parameters and optimizer state only through :mod:`moomins.models.optim_o
 
 | module | holds |
 | --- | --- |
-| ``density`` | multi-instance adaptive density control (Eq. tau_new): :class:`~moomins.strategy.density.DensityStrategy` |
-| ``removal`` | robust instance removal (Eq. robust median): :class:`~moomins.strategy.removal.RemovalStrategy` |
+| ``density`` | multi-instance adaptive density control (Eq. tau_new), ``DensityStrategy`` |
+| ``removal`` | robust instance removal (Eq. robust median), ``RemovalStrategy`` |
 
 The system calls them after every optimizer update in a fixed order (density control, then
 removal) on the events of :mod:`moomins.schedule`.

@@ -127,7 +127,8 @@ class DensityState:
     history: list = field(default_factory=list)  # one Densification per densification
 
     @staticmethod
-    def zeros(n: int, device: torch.device | str = "cpu", generator: Optional[torch.Generator] = None) -> "DensityState":
+    def zeros(n: int, device: torch.device | str = "cpu",
+              generator: Optional[torch.Generator] = None) -> "DensityState":
         return DensityState(torch.zeros(n, device=device), torch.zeros(n, device=device),
                             generator if generator is not None else torch.Generator())
 

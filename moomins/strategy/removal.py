@@ -71,8 +71,8 @@ class RemovalState:
 
     @staticmethod
     def from_dict(values: dict) -> "RemovalState":
-        return RemovalState(np.asarray(values["errors"], dtype=float), list(values["removed"]),
-                            [(int(step), RemovalDecision(**decision)) for step, decision in values.get("decisions", [])])
+        decisions = [(int(step), RemovalDecision(**decision)) for step, decision in values.get("decisions", [])]
+        return RemovalState(np.asarray(values["errors"], dtype=float), list(values["removed"]), decisions)
 
 
 @dataclass

@@ -53,12 +53,13 @@ def test_chamfer_through_the_alignment_is_small_in_gt_units_and_the_mesh_is_writ
     assert out.chamfer is not None and out.chamfer < 0.03 * s, out
     assert out.chamfer_est_to_gt < 0.03 * s and out.chamfer_gt_to_est < 0.03 * s
     # A stage that is not configured does nothing.
-    assert MeshEvaluator(tmp_path, gt, MeshEvalConfig(mesh=options, stages=["final"]))(system, "init", alignment) is None
+    final_only = MeshEvaluator(tmp_path, gt, MeshEvalConfig(mesh=options, stages=["final"]))
+    assert final_only(system, "init", alignment) is None
 
 
 def test_without_gt_mesh_only_the_mesh_is_made(tmp_path: Path) -> None:
-    out = MeshEvaluator(tmp_path, None, MeshEvalConfig(mesh=MeshOptions(n_views=60, resolution=32,
-                                                                         voxels_per_radius=15)))(_System(), "init", None)
+    options = MeshOptions(n_views=60, resolution=32, voxels_per_radius=15)
+    out = MeshEvaluator(tmp_path, None, MeshEvalConfig(mesh=options))(_System(), "init", None)
     assert out.chamfer is None and out.faces > 0 and (tmp_path / "mesh_init.ply").is_file()
 
 
@@ -70,7 +71,8 @@ def test_init_mesh_is_of_the_surfels_made_opaque(tmp_path: Path) -> None:
     evaluator = MeshEvaluator(tmp_path, None, MeshEvalConfig(mesh=options))
     assert evaluator(system, "init", None).faces > 0
     assert evaluator(system, "final", None).faces == 0  # nothing reaches alpha 0.5
-    assert MeshEvaluator(tmp_path, None, MeshEvalConfig(mesh=options, opaque_init=False))(system, "init", None).faces == 0
+    transparent = MeshEvaluator(tmp_path, None, MeshEvalConfig(mesh=options, opaque_init=False))
+    assert transparent(system, "init", None).faces == 0
 
 
 def test_a_runaway_icp_scale_falls_back_to_the_pose_alignment(tmp_path: Path, monkeypatch) -> None:  # noqa: ANN001

@@ -235,4 +235,5 @@ def test_the_strategies_state_and_the_dropout_generator_round_trip_through_a_che
     # the next Gaussian-dropout draw is the one the first system would make
     a = system.compose(torch.arange(scene.J), dropout=True).canonical_index
     b = restored.compose(torch.arange(scene.J), dropout=True).canonical_index
-    assert torch.equal(a, b) and not torch.equal(a, fresh().compose(torch.arange(scene.J), dropout=True).canonical_index)
+    first_draw = fresh().compose(torch.arange(scene.J), dropout=True).canonical_index
+    assert torch.equal(a, b) and not torch.equal(a, first_draw)

@@ -57,12 +57,11 @@ def typical_instance_size_px(scene: MultiInstanceScene) -> float:
     return float(np.median(np.sqrt(scene.visible_masks.reshape(scene.J, -1).sum(1))))
 
 
-def build_schedule(cfg: DictConfig, scene: MultiInstanceScene) -> Schedule:
+def build_schedule(model: ModelConfig, callbacks: CallbacksConfig, max_steps: int,
+                   scene: MultiInstanceScene) -> Schedule:
     """The run's schedule from ``model``, ``callbacks.adc``, ``callbacks.instance_removal`` and
     ``trainer.max_steps``."""
-    callbacks = callbacks_config(cfg)
-    return Schedule.build(model_config(cfg), callbacks.adc, callbacks.instance_removal,
-                          int(cfg.trainer.max_steps), typical_instance_size_px(scene))
+    return Schedule.build(model, callbacks.adc, callbacks.instance_removal, max_steps, typical_instance_size_px(scene))
 
 
 def build_surfels(init: Initialisation, surfel_cfg: SurfelConfig, channels: int, seed: int) -> CanonicalSurfels:
@@ -87,7 +86,7 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
     seed = int(cfg.seed)
     model = model_config(cfg)
     callbacks = callbacks_config(cfg)
-    schedule = build_schedule(cfg, scene)
+    schedule = build_schedule(model, callbacks, int(cfg.trainer.max_steps), scene)
     surfels = build_surfels(init, model.surfels, scene.channels, seed)
     poses = InstancePoses(torch.as_tensor(init.R).float(), torch.as_tensor(init.t).float())
     hull = model.surfels.geometry == "hull"

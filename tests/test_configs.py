@@ -1,7 +1,11 @@
-"""Every config file in conf/ composes (real Hydra), and the command line validates it."""
+"""Every config file in conf/ composes (real Hydra), every experiment, ablation and sweep
+instantiates, and the command line validates the config."""
 
 from __future__ import annotations
 
+import functools
+import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -22,6 +26,13 @@ def _all_options() -> list[tuple[str, str]]:
     return sorted((p.parent.name, p.stem) for p in CONF.glob("*/*.yaml"))
 
 
+@functools.lru_cache(maxsize=None)
+def _composed(group: str, name: str):  # noqa: ANN202
+    """conf/train.yaml with ``[+]group=name``, composed once for the tests of this file (read-only)."""
+    prefix = "+" if group in ADDED_GROUPS else ""
+    return compose_config([f"{prefix}{group}={name}"])
+
+
 def test_conf_has_every_group_of_the_design() -> None:
     groups = {p.name for p in CONF.iterdir() if p.is_dir()}
     assert groups >= {"data", "model", "rasterizer", "init", "callbacks", "trainer", "experiment", "ablation", "sweep"}
@@ -29,8 +40,7 @@ def test_conf_has_every_group_of_the_design() -> None:
 
 @pytest.mark.parametrize(("group", "name"), _all_options())
 def test_every_config_file_composes(group: str, name: str) -> None:
-    prefix = "+" if group in ADDED_GROUPS else ""
-    cfg = compose_config([f"{prefix}{group}={name}"])
+    cfg = _composed(group, name)
     container = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=False)
     assert isinstance(container, dict) and {"data", "model", "rasterizer", "trainer"} <= set(container)
     missing = OmegaConf.missing_keys(cfg)
@@ -38,17 +48,48 @@ def test_every_config_file_composes(group: str, name: str) -> None:
     assert missing <= {"data.scene_dir", "data.dir", "segmenter.path", "segmenter.prompt", "segmenter.checkpoint"}, missing
 
 
-def test_unknown_option_fails_at_composition() -> None:
-    result = subprocess.run([sys.executable, "-m", "moomins.train", "rasterizer=nope", "trainer.max_steps=0"],
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode != 0 and "nope" in result.stderr
+# The command-line cases run in ONE helper process (tests/datamodules/readers/cli_driver.py runs
+# ``python -m moomins.train`` per job with runpy: interpreter start-up is most of the cost).
+CLI_CASES = {
+    "unknown_option": ["rasterizer=nope", "trainer.max_steps=0"],
+    "bad_value": ["trainer.max_steps=-3"],
+    "wrong_type": ["model.lr.means=abc", "trainer.max_steps=0"],
+    "unknown_key": ["+model.lr.means_typo=1", "trainer.max_steps=0"],
+}
 
 
-def test_bad_value_fails_with_one_clear_line(tmp_path: Path) -> None:
-    result = subprocess.run([sys.executable, "-m", "moomins.train", "trainer.max_steps=-3",
-                             f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2
-    assert "trainer.max_steps must be an integer >= 0" in result.stderr and "Traceback" not in result.stderr
+@pytest.fixture(scope="module")
+def cli(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[int, str]]:
+    """(exit code, stderr) of ``python -m moomins.train`` for each of CLI_CASES."""
+    repo = CONF.parent
+    work = tmp_path_factory.mktemp("cli")
+    jobs = [{"name": name, "argv": [*argv, f"hydra.run.dir={work / name}"]} for name, argv in CLI_CASES.items()]
+    (work / "jobs.json").write_text(json.dumps(jobs))
+    env = {**os.environ, "PYTHONPATH": str(repo), "HYDRA_FULL_ERROR": "0"}
+    subprocess.run([sys.executable, str(repo / "tests" / "datamodules" / "readers" / "cli_driver.py"),
+                    str(work / "jobs.json"), str(work / "results.json")], cwd=repo, env=env, check=True, timeout=300)
+    results = json.loads((work / "results.json").read_text())
+    return {name: (r["code"], r["stderr"]) for name, r in results.items()}
+
+
+def test_unknown_option_fails_at_composition(cli: dict) -> None:
+    code, stderr = cli["unknown_option"]
+    assert code != 0 and "nope" in stderr
+
+
+def test_bad_value_fails_with_one_clear_line(cli: dict) -> None:
+    code, stderr = cli["bad_value"]
+    assert code == 2
+    assert "trainer.max_steps must be an integer >= 0" in stderr and "Traceback" not in stderr
+
+
+@pytest.mark.parametrize(("case", "key"), [("wrong_type", "model.lr.means"), ("unknown_key", "means_typo")])
+def test_a_wrong_type_or_key_fails_naming_it_without_a_traceback(cli: dict, case: str, key: str) -> None:
+    """``model.lr.means=abc`` fails as Hydra composes (its message names the key); a key Hydra
+    force-adds (``+model.lr.means_typo=1``) fails the schema check before anything runs."""
+    code, stderr = cli[case]
+    assert code != 0 and key in stderr, stderr
+    assert "Traceback" not in stderr
 
 
 # ---------------------------------------------------------------- structured configs, instantiated
@@ -88,7 +129,7 @@ def test_every_experiment_ablation_and_sweep_instantiates(group: str, name: str,
     from moomins.configs.store import check_config, to_schema
     from moomins.models.system import MooMInsSystem
 
-    cfg = compose_config([f"+{group}={name}", "rasterizer=torch"])
+    cfg = _composed(group, name)
     check_config(cfg)
     assert to_schema(cfg.data, DATA_SCHEMAS[cfg.data.reader], "data").reader == cfg.data.reader
     assert to_schema(cfg.init, INIT_SCHEMAS[cfg.init.name], "init").name == cfg.init.name
@@ -105,17 +146,10 @@ def test_every_experiment_ablation_and_sweep_instantiates(group: str, name: str,
 def test_ablations_change_what_they_name() -> None:
     from moomins.build import callbacks_config, model_config
 
-    assert model_config(compose_config(["+ablation=no_mask_loss"])).loss.weights.mask == 0.0
-    assert model_config(compose_config(["+ablation=no_gaussian_dropout"])).gaussian_dropout == 0.0
-    assert model_config(compose_config(["+ablation=no_far"])).illumination.use_far is False
-    assert callbacks_config(compose_config(["+ablation=no_removal"])).instance_removal.enabled is False
-    assert model_config(compose_config(["+experiment=demo"])).coarse_to_fine.translation_only is True
+    assert model_config(_composed("ablation", "no_mask_loss")).loss.weights.mask == 0.0
+    assert model_config(_composed("ablation", "no_gaussian_dropout")).gaussian_dropout == 0.0
+    assert model_config(_composed("ablation", "no_far")).illumination.use_far is False
+    assert callbacks_config(_composed("ablation", "no_removal")).instance_removal.enabled is False
+    assert model_config(_composed("experiment", "demo")).coarse_to_fine.translation_only is True
 
 
-@pytest.mark.parametrize(("override", "key"), [("model.lr.means=abc", "model.lr.means"),
-                                               ("+model.lr.means_typo=1", "means_typo")])
-def test_a_wrong_type_or_key_fails_naming_it_without_a_traceback(override: str, key: str, tmp_path: Path) -> None:
-    result = subprocess.run([sys.executable, "-m", "moomins.train", override, "trainer.max_steps=0",
-                             f"hydra.run.dir={tmp_path}"], capture_output=True, text=True, timeout=120)
-    assert result.returncode != 0 and key in result.stderr, result.stderr
-    assert "Traceback" not in result.stderr

@@ -72,12 +72,18 @@ def _unknown_key_error(path: str, schema: Any) -> ConfigError:
     return ConfigError(f"{where or 'the config'}: unknown keys [{key!r}]; known: {known}")
 
 
+def _check_keys(node: DictConfig, schema: type, where: str) -> None:
+    """ConfigError naming the first key of ``node`` (typed by ``schema``) that its schema does not have."""
+    unknown = [key for key in unknown_keys(node) if key != "hydra" and not key.startswith("hydra.")]
+    if unknown:
+        parent = unknown[0].rpartition(".")[0]
+        owner = OmegaConf.get_type(OmegaConf.select(node, parent)) if parent else schema
+        raise _unknown_key_error(f"{where}.{unknown[0]}" if where else unknown[0], owner)
+
+
 def check_config(cfg: DictConfig) -> None:
     """ConfigError naming the first key of the composed ``cfg`` that its schema does not have."""
-    unknown = [key for key in unknown_keys(cfg) if key != "hydra" and not key.startswith("hydra.")]
-    if unknown:
-        where = unknown[0].rpartition(".")[0]
-        raise _unknown_key_error(unknown[0], OmegaConf.get_type(OmegaConf.select(cfg, where)) if where else TrainConfig)
+    _check_keys(cfg, TrainConfig, "")
 
 
 def to_schema(node: DictConfig | Mapping[str, Any], schema: type[T], where: str) -> T:
@@ -85,6 +91,11 @@ def to_schema(node: DictConfig | Mapping[str, Any], schema: type[T], where: str)
 
     Unknown keys and values of the wrong type raise ConfigError naming ``where.key``.
     """
+    if isinstance(node, DictConfig) and OmegaConf.get_type(node) is schema:
+        # Composed from the schema: its values were type-checked as they were set; only a key
+        # that Hydra force-added (``+key=...``) can be wrong.
+        _check_keys(node, schema, where)
+        return OmegaConf.to_object(node)  # type: ignore[return-value]
     values = OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else dict(node)
     try:
         return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), values))  # type: ignore[return-value]

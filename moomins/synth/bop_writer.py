@@ -27,7 +27,7 @@ import numpy as np
 from plyfile import PlyData, PlyElement
 
 from moomins.errors import ConfigError
-from moomins.synth.objects import ObjectModel
+from moomins.synth.model import ObjectModel
 
 OBJ_ID = 1
 IM_ID = 0

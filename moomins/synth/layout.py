@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from moomins.errors import ConfigError
-from moomins.synth.objects import ObjectModel
+from moomins.synth.model import ObjectModel
 
 REFERENCE_WIDTH = 640  # focal lengths are given for this width and scale with the image
 
@@ -202,10 +202,12 @@ def _unique_dirs(d: np.ndarray, tol: float = 1e-6) -> np.ndarray:
 
 
 def convex_hull(model: ObjectModel) -> _Hull:
-    hull = ConvexHull(model.vertices)
-    pts = model.vertices[hull.vertices]
+    """The object's collision hull: of its ``hull_points`` where it has them, else of its vertices."""
+    points = model.vertices if model.hull_points is None else model.hull_points
+    hull = ConvexHull(points)
+    pts = points[hull.vertices]
     normals = _unique_dirs(hull.equations[:, :3])
-    tri = model.vertices[hull.simplices]
+    tri = points[hull.simplices]
     e = np.concatenate([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]])
     # Triangulation diagonals inside flat facets add axes that are not needed; extra axes
     # never make the test wrong (any axis that separates, separates), only a little slower.
@@ -217,13 +219,18 @@ def _hulls_intersect(h: _Hull, Ra: np.ndarray, ta: np.ndarray, Rb: np.ndarray, t
                      clearance: float) -> bool:
     """True unless some separating axis separates the two posed hulls by ``clearance`` mm."""
     pa, pb = h.points @ Ra.T + ta, h.points @ Rb.T + tb
+
+    def separated(axes: np.ndarray) -> bool:
+        sa, sb = pa @ axes.T, pb @ axes.T
+        return bool(((sa.max(0) + clearance <= sb.min(0)) | (sb.max(0) + clearance <= sa.min(0))).any())
+
+    # The face normals first: they settle most tests, and the edge pairs (E^2 axes) are costly.
+    if separated(np.concatenate([h.normals @ Ra.T, h.normals @ Rb.T])):
+        return False
     ea, eb = h.edges @ Ra.T, h.edges @ Rb.T
     cross = np.cross(ea[:, None, :], eb[None, :, :]).reshape(-1, 3)
     nrm = np.linalg.norm(cross, axis=1)
-    axes = np.concatenate([h.normals @ Ra.T, h.normals @ Rb.T, cross[nrm > 1e-6] / nrm[nrm > 1e-6, None]])
-    sa, sb = pa @ axes.T, pb @ axes.T
-    apart = (sa.max(0) + clearance <= sb.min(0)) | (sb.max(0) + clearance <= sa.min(0))
-    return not bool(apart.any())
+    return not separated(cross[nrm > 1e-6] / nrm[nrm > 1e-6, None])
 
 
 def place_pile(model: ObjectModel, n: int, K: np.ndarray, width: int, height: int, floor: Floor,

@@ -16,9 +16,9 @@ from moomins.synth.layout import _Hull, _hulls_intersect, convex_hull, floor_fra
 from moomins.synth.objects import make_box, make_die, make_nut, make_object
 
 
-@pytest.mark.parametrize("name", ["die", "metal", "box"])
-def test_meshes_are_closed_outward_and_centred(name: str) -> None:
-    m = make_object(name)
+@pytest.mark.parametrize("name, shape", [("die", ""), ("metal", "nut"), ("metal", "bushing"), ("box", "")])
+def test_meshes_are_closed_outward_and_centred(name: str, shape: str) -> None:
+    m = make_object(name, shape)
     tm = trimesh.Trimesh(m.vertices, m.faces, process=True)  # merges the duplicated vertices
     assert tm.is_watertight and tm.is_winding_consistent
     assert tm.volume > 0  # outward

@@ -10,14 +10,15 @@ import numpy as np
 
 from moomins.errors import SceneError
 from moomins.synth import bop_writer, layout, render
-from moomins.synth.objects import ObjectModel, make_object
+from moomins.synth.model import ObjectModel
+from moomins.synth.objects import make_object
 from moomins.synth.options import SynthOptions, make_options
 
 FORMAT_VERSION = 1
 
 
 def _model(opts: SynthOptions) -> ObjectModel:
-    model = make_object(opts.object)
+    model = make_object(opts.object, opts.shape, opts.print, opts.size)
     if opts.object == "box":
         # Rest faces are (-z: front up, +z: upside down, +y, -y: on a long side).
         flat = 1.0 - opts.side
@@ -40,14 +41,28 @@ def _poses(opts: SynthOptions, model: ObjectModel, K: np.ndarray, floor: layout.
                                 gap_px=opts.gap * scale, margin_px=2 * scale)
 
 
+def _symmetry_note(model: ObjectModel) -> str:
+    if model.symmetries_continuous:
+        return f"{len(model.symmetries_continuous)} continuous (rotation about the axis)"
+    if model.symmetries_discrete:
+        return f"{len(model.symmetries_discrete)} non-identity discrete"
+    return "none (textures break them)"
+
+
+def _lighting(opts: SynthOptions) -> render.Lighting:
+    return render.Lighting(opts.lighting, opts.env, opts.light, opts.light_azimuth, opts.light_elevation,
+                           opts.env_rotation)
+
+
 def generate_scene(object: str = "die", instances: int = 0, width: int = 640, height: int = 480,
                    seed: int = 0, out: Path | str | None = None, **options: Any) -> Path:
     """Render a synthetic BOP scene (image 0, obj_id 1) into ``out`` and return its path.
 
     object: 'die' | 'metal' | 'box'; instances: count (0 = the object's default); width, height:
     pixels; seed: reproduces the scene; options: see :class:`moomins.synth.options.SynthOptions`
-    (distance, tilt, focal, spp, lighting, env, light, floor, gap, flip, side, pile_radius,
-    max_tilt, depth_scale, variant, overwrite). Raises ConfigError for a bad option or an
+    (print, shape, size, distance, tilt, focal, spp, lighting, env, light, light_azimuth,
+    light_elevation, env_rotation, floor, gap, flip, side, pile_radius, max_tilt, depth_scale,
+    variant, overwrite). Raises ConfigError for a bad option or an
     unwritable / non-empty out folder.
     """
     opts = make_options(object=object, instances=instances, width=width, height=height, seed=seed,
@@ -73,7 +88,7 @@ def generate_scene(object: str = "die", instances: int = 0, width: int = 640, he
             raise SceneError(f"{stray} visible pixels lie outside their amodal masks")
         visible &= amodal
         rgb = render.render_rgb(model, poses, geom, K, opts.width, opts.height, floor, opts.distance,
-                                opts.floor, render.Lighting(opts.lighting, opts.env, opts.light),
+                                opts.floor, _lighting(opts),
                                 opts.spp, opts.max_depth, opts.seed, tex, variant)
         bop_writer.write_scene(tmp, K, opts.depth_scale, poses, rgb, depth, amodal, visible)
         import mitsuba
@@ -81,7 +96,6 @@ def generate_scene(object: str = "die", instances: int = 0, width: int = 640, he
         meta = {"format_version": FORMAT_VERSION, "generator": "moomins.synth", "options": opts.to_json(),
                 "variant": variant, "mitsuba": mitsuba.__version__,
                 "object": {"name": model.name, "diameter_mm": model.diameter,
-                           "symmetries": "none (textures break them)" if not model.symmetries_discrete
-                           else f"{len(model.symmetries_discrete)} non-identity discrete"}}
+                           "symmetries": _symmetry_note(model)}}
         (tmp / "synth.json").write_text(json.dumps(meta, indent=1) + "\n")
     return opts.out

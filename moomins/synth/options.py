@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from moomins.errors import ConfigError
-from moomins.synth.objects import OBJECTS
+from moomins.synth.objects import OBJECTS, SHAPES
 from moomins.synth.render import LIGHTINGS, VARIANTS
 
 DEFAULT_INSTANCES = {"die": 40, "metal": 30, "box": 22}
@@ -24,6 +24,19 @@ class SynthOptions:
     the minimum image distance (px at 640 wide) between instances that must not overlap.
     flip / side: fractions of boxes lying upside down / on a long side. pile_radius=0 sizes
     the metal pile from the instance count.
+
+    The object: print=N (0 = the original) is another face design of the die, another package
+    design of the box, another finish (conductor, roughness, tint) of the metal; the print
+    depends on N alone, not on the seed. shape: the metal part, 'nut' or 'bushing' (a flanged
+    cylinder with a bore); '' = the object's first shape (die: dodecahedron, metal: nut, box:
+    pack). size scales the object (1 = die 40 mm across, nut 36 mm across flats, box 60 x 40 x
+    15 mm).
+
+    The light: light_azimuth / light_elevation (degrees) place the key light of the studio and
+    area presets as seen from the floor centre: azimuth 0 towards the image's right, 90 towards
+    its top, elevation above the floor (10..90); unset (none) keeps the original place (66.4
+    degrees up, right or left below the image by the seed). env_rotation (degrees,
+    counter-clockwise seen from above) turns the studio preset's environment map.
     """
 
     object: str = "die"
@@ -32,6 +45,9 @@ class SynthOptions:
     height: int = 480
     seed: int = 0
     out: Path | None = None
+    print: int = 0
+    shape: str = ""
+    size: float = 1.0
     distance: float = 600.0
     tilt: float = 0.0
     focal: float = 750.0
@@ -40,6 +56,9 @@ class SynthOptions:
     lighting: str = "studio"
     env: float = 1.0
     light: float = 1.0
+    light_azimuth: float | None = None
+    light_elevation: float | None = None
+    env_rotation: float = 0.0
     floor: tuple[float, float, float] = (0.42, 0.40, 0.36)
     gap: float = 3.0
     flip: float = 0.3
@@ -55,6 +74,8 @@ class SynthOptions:
             raise ConfigError(f"unknown object={self.object!r}; choose one of {', '.join(OBJECTS)}")
         if self.instances == 0:
             self.instances = DEFAULT_INSTANCES[self.object]
+        if self.shape == "":
+            self.shape = SHAPES[self.object][0]
         checks = [
             (self.instances >= 1, "instances= must be >= 1"),
             (16 <= self.width <= 8192 and 16 <= self.height <= 8192, "width= and height= must lie in 16..8192"),
@@ -74,14 +95,30 @@ class SynthOptions:
             (self.depth_scale > 0, "depth_scale= must be > 0 (mm per depth unit)"),
             (self.variant in VARIANTS, f"variant= must be one of {', '.join(VARIANTS)}"),
             (self.out is not None, "out=DIR is required (the scene folder to write)"),
-        ]
+            (self.print >= 0, "print= must be >= 0 (0 = the original print)"),
+            (self.shape in SHAPES[self.object],
+             f"shape= must be one of {', '.join(SHAPES[self.object])} for object={self.object}"),
+            (0.25 <= self.size <= 4.0, "size= must lie in [0.25, 4] (a scale factor)"),
+        ] + self._light_checks()
         for ok, msg in checks:
             if not ok:
                 raise ConfigError(msg)
         self.out = Path(self.out)  # type: ignore[arg-type]
 
+    def _light_checks(self) -> list[tuple[bool, str]]:
+        placed = self.light_azimuth is not None or self.light_elevation is not None
+        return [
+            (self.light_azimuth is None or abs(self.light_azimuth) <= 360, "light_azimuth= must lie in [-360, 360]"),
+            (self.light_elevation is None or 10 <= self.light_elevation <= 90, "light_elevation= must lie in [10, 90]"),
+            (not (placed and self.lighting == "uniform"),
+             "lighting=uniform has no key light: light_azimuth= and light_elevation= need studio or area"),
+            (abs(self.env_rotation) <= 360, "env_rotation= must lie in [-360, 360]"),
+            (self.env_rotation == 0 or self.lighting == "studio",
+             "env_rotation= turns the environment map, which only lighting=studio has"),
+        ]
+
     def to_json(self) -> dict[str, Any]:
-        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) }
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["out"] = str(self.out)
         d["floor"] = list(self.floor)
         return d
@@ -95,6 +132,10 @@ def _convert(name: str, value: Any) -> Any:
     try:
         if name == "out":
             return Path(value)
+        if default is None:  # an optional number: unset by none / null / an empty value
+            if value is None or (isinstance(value, str) and value.strip().lower() in ("", "none", "null")):
+                return None
+            return float(value)
         if name == "floor":
             if isinstance(value, str):
                 value = [float(v) for v in value.split(",")]

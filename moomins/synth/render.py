@@ -29,7 +29,7 @@ import numpy as np
 
 from moomins.errors import BackendUnavailableError, ConfigError
 from moomins.synth.layout import Floor
-from moomins.synth.objects import ObjectModel
+from moomins.synth.model import ObjectModel
 
 VARIANTS = ("auto", "scalar_rgb", "llvm_ad_rgb")
 _PROBE = (
@@ -133,11 +133,21 @@ def instance_mesh(mi: Any, name: str, model: ObjectModel, vertices: np.ndarray, 
 @dataclass
 class Lighting:
     """kind: 'studio' (environment + area light), 'uniform' (constant environment only) or
-    'area' (area light + dim constant environment); env and light scale the radiances."""
+    'area' (area light + dim constant environment); env and light scale the radiances.
+
+    azimuth, elevation (degrees, floor frame: azimuth 0 towards the image's right, 90 towards
+    its top; elevation above the floor): where the area light stands, seen from the floor
+    centre. None keeps the original place: 66.4 degrees up, at azimuth -35 or -145 (right or
+    left below the image, by the scene's seed). env_rotation (degrees, counter-clockwise seen
+    from above) turns the studio environment about the floor normal.
+    """
 
     kind: str = "studio"
     env: float = 1.0
     light: float = 1.0
+    azimuth: float | None = None
+    elevation: float | None = None
+    env_rotation: float = 0.0
 
 
 LIGHTINGS = ("studio", "uniform", "area")
@@ -160,20 +170,38 @@ def _env_bitmap(rng: np.random.Generator, h: int = 64, w: int = 128) -> np.ndarr
     return (img[..., None] * tint).astype(np.float32)
 
 
+# The original area light's place in the floor frame, in camera distances: right (or left) of
+# and below the image centre, high above the floor.
+_LIGHT_PLACE = np.array([0.5, -0.35, 1.4])
+
+
+def _light_position(distance: float, lighting: Lighting, side: int) -> np.ndarray:
+    """Floor-frame position (mm) of the area light's centre."""
+    if lighting.azimuth is None and lighting.elevation is None:
+        return _LIGHT_PLACE * distance * np.r_[side, 1, 1]
+    x, y, z = _LIGHT_PLACE * np.r_[side, 1, 1]
+    az = np.deg2rad(lighting.azimuth) if lighting.azimuth is not None else np.arctan2(y, x)
+    el = np.deg2rad(lighting.elevation) if lighting.elevation is not None else np.arctan2(z, np.hypot(x, y))
+    r = distance * float(np.linalg.norm(_LIGHT_PLACE))  # the same distance as the original place
+    return r * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+
+
 def _emitters(mi: Any, floor: Floor, distance: float, lighting: Lighting, rng: np.random.Generator) -> dict:
     out: dict[str, Any] = {}
-    M = np.eye(4)  # envmap local +y (its "up") onto the floor normal
-    M[:3, :3] = floor.R @ np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
     if lighting.kind == "studio":
+        a = np.deg2rad(lighting.env_rotation)
+        turn = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+        M = np.eye(4)  # envmap local +y (its "up") onto the floor normal, turned about it
+        M[:3, :3] = floor.R @ (turn @ np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]]))
         bmp = mi.Bitmap(_env_bitmap(rng) * lighting.env)
         out["env"] = {"type": "envmap", "bitmap": bmp, "to_world": _transform(mi, M)}
     else:
         level = 1.0 if lighting.kind == "uniform" else 0.15
         out["env"] = {"type": "constant", "radiance": {"type": "rgb", "value": [level * lighting.env] * 3}}
     if lighting.kind in ("studio", "area"):
-        # A 300 mm square soft box up and to the side, aimed at the floor centre: soft shadows.
-        p_f = np.array([0.5 * distance, -0.35 * distance, 1.4 * distance]) * np.r_[rng.choice([-1, 1]), 1, 1]
-        p = floor.R @ p_f + floor.t
+        # A 300 mm square soft box aimed at the floor centre: soft shadows.
+        side = int(rng.choice([-1, 1]))  # drawn whatever the options, so the draws stay aligned
+        p = floor.R @ _light_position(distance, lighting, side) + floor.t
         z = floor.t - p
         z /= np.linalg.norm(z)
         x = np.cross(z, floor.R[:, 0])
@@ -194,15 +222,21 @@ def _floor_mesh(floor: Floor, half: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _bsdf(mi: Any, model: ObjectModel, texture_path: Path | None) -> Any:
+    f = model.finish
     if model.material == "metal":
-        return mi.load_dict({"type": "roughconductor", "material": "Cr", "distribution": "ggx", "alpha": 0.15})
+        d: dict[str, Any] = {"type": "roughconductor", "material": f.conductor, "distribution": "ggx",
+                             "alpha": f.roughness}
+        if f.tint is not None:
+            d["specular_reflectance"] = {"type": "rgb", "value": list(f.tint)}
+        return mi.load_dict(d)
     refl: Any = {"type": "rgb", "value": model.colour.tolist()}
     if texture_path is not None:
         refl = {"type": "bitmap", "filename": str(texture_path), "filter_type": "bilinear", "wrap_mode": "clamp"}
     if model.material == "paper":
-        return mi.load_dict({"type": "roughplastic", "distribution": "ggx", "alpha": 0.45,
+        return mi.load_dict({"type": "roughplastic", "distribution": "ggx", "alpha": f.roughness,
                              "diffuse_reflectance": refl, "specular_reflectance": 0.35})
-    return mi.load_dict({"type": "roughplastic", "distribution": "ggx", "alpha": 0.2, "diffuse_reflectance": refl})
+    return mi.load_dict({"type": "roughplastic", "distribution": "ggx", "alpha": f.roughness,
+                         "diffuse_reflectance": refl})
 
 
 @dataclass

@@ -15,9 +15,12 @@ from moomins.synth import generate_scene
 
 # Small but not tiny: at 320x240 a half-pixel shift costs a 25 px object ~10 % IoU.
 SMALL = {
-    "die": dict(instances=8, width=320, height=240),
-    "metal": dict(instances=12, width=320, height=240),
-    "box": dict(instances=6, width=320, height=240),
+    "die": dict(object="die", instances=8, width=320, height=240),
+    "metal": dict(object="metal", instances=12, width=320, height=240),
+    "box": dict(object="box", instances=6, width=320, height=240),
+    # The other metal part, in another finish under a moved light.
+    "bushing": dict(object="metal", shape="bushing", print=2, instances=12, width=320, height=240,
+                    light_azimuth=120.0, light_elevation=40.0),
 }
 COMMON = dict(spp=2, max_depth=3, variant="scalar_rgb")
 
@@ -71,6 +74,6 @@ def load_scene(path: Path) -> LoadedScene:
 def small_scenes(tmp_path_factory: pytest.TempPathFactory) -> dict[str, LoadedScene]:
     root = tmp_path_factory.mktemp("synth")
     return {
-        name: load_scene(generate_scene(object=name, seed=3, out=root / name, **kw, **COMMON))
+        name: load_scene(generate_scene(seed=3, out=root / name, **kw, **COMMON))
         for name, kw in SMALL.items()
     }

@@ -7,7 +7,7 @@ import pytest
 
 from moomins.eval.silhouette import mesh_depth, mesh_silhouette
 
-OBJECTS = ["die", "metal", "box"]
+OBJECTS = ["die", "metal", "box", "bushing"]
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> float:
@@ -46,8 +46,9 @@ def test_die_and_box_do_not_overlap_and_metal_instances_occlude_each_other(small
     for name in ("die", "box"):
         s = small_scenes[name]
         assert np.array_equal(s.visible, s.amodal), name
-    fr = np.array([i["visib_fract"] for i in small_scenes["metal"].info])
-    assert (fr < 0.9).sum() >= 2, f"the pile hardly occludes: {fr}"
+    for name in ("metal", "bushing"):
+        fr = np.array([i["visib_fract"] for i in small_scenes[name].info])
+        assert (fr < 0.9).sum() >= 2, f"the {name} pile hardly occludes: {fr}"
 
 
 @pytest.mark.parametrize("name", OBJECTS)
@@ -78,7 +79,8 @@ def test_model_and_models_info(small_scenes, name: str) -> None:
     assert mi["size_x"] == pytest.approx(np.ptp(v[:, 0]), rel=1e-5)
     assert mi["min_z"] == pytest.approx(v[:, 2].min(), abs=1e-4)
     assert 35 < d < 80  # mm
-    assert mi["symmetries_continuous"] == []
+    rotation_about_z = [{"axis": [0.0, 0.0, 1.0], "offset": [0.0, 0.0, 0.0]}]
+    assert mi["symmetries_continuous"] == (rotation_about_z if name == "bushing" else [])
     assert len(mi["symmetries_discrete"]) == (11 if name == "metal" else 0)
     if name in ("die", "box"):
         header = (s.path / "models" / "obj_000001.ply").read_bytes()[:2000]

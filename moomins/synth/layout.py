@@ -201,16 +201,33 @@ def _unique_dirs(d: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     return np.array(out)
 
 
+def _crease_edges(hull: ConvexHull) -> np.ndarray:
+    """Directions (E,3) of the hull's edges between facets that are not coplanar."""
+    out = []
+    for i, simplex in enumerate(hull.simplices):
+        for k, j in enumerate(hull.neighbors[i]):
+            if j > i and abs(hull.equations[i, :3] @ hull.equations[j, :3]) < 1 - 1e-9:
+                a, b = np.delete(simplex, k)
+                out.append(hull.points[b] - hull.points[a])
+    return np.array(out)
+
+
 def convex_hull(model: ObjectModel) -> _Hull:
     """The object's collision hull: of its ``hull_points`` where it has them, else of its vertices."""
-    points = model.vertices if model.hull_points is None else model.hull_points
-    hull = ConvexHull(points)
-    pts = points[hull.vertices]
+    if model.hull_points is not None:
+        # Only the creases: the diagonals that triangulate a 16-gon's flat facets would square
+        # the edge pairs to test for no gain.
+        hull = ConvexHull(model.hull_points)
+        edges = _unique_dirs(_crease_edges(hull))
+        return _Hull(model.hull_points[hull.vertices], _unique_dirs(hull.equations[:, :3]), edges)
+    hull = ConvexHull(model.vertices)
+    pts = model.vertices[hull.vertices]
     normals = _unique_dirs(hull.equations[:, :3])
-    tri = points[hull.simplices]
+    tri = model.vertices[hull.simplices]
     e = np.concatenate([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]])
     # Triangulation diagonals inside flat facets add axes that are not needed; extra axes
     # never make the test wrong (any axis that separates, separates), only a little slower.
+    # They stay for the meshes of the original objects, so that their piles stay as they were.
     edges = _unique_dirs(e[np.linalg.norm(e, axis=1) > 1e-9])
     return _Hull(pts, normals, edges)
 

@@ -1,7 +1,8 @@
 """The ``synthetic`` scene reader: generate a BOP scene with ``moomins.synth`` (cached), read it.
 
 The scene is written once to ``cache_dir/<object>_<instances>_<W>x<H>_s<seed>_<hash>``, the hash
-covering the generator ``options``; later runs read the cached copy. Generation goes to a
+covering the generator ``options``; later runs read the cached copy. ``set`` names a scene of
+the generator's scene sets instead (``die40/test/1``, see ``python -m moomins.synth.sets``). Generation goes to a
 temporary folder renamed into place when complete, so an interrupted run leaves no half scene
 and two concurrent runs do not read each other's partial output.
 """
@@ -42,21 +43,26 @@ def cache_key(obj: str, instances: int, width: int, height: int, seed: int, opti
 def read_synthetic(cfg: Mapping[str, Any]) -> MultiInstanceScene:
     """Scene reader for ``object`` ("die"), ``instances`` (20), ``width`` (320), ``height`` (240),
     ``seed`` (0), ``cache_dir`` (None: :func:`default_cache_dir`), ``options`` ({}: passed to
-    the generator) and the bop reader's ``image_id`` (0), ``obj_id`` (1), ``visib_fract_min`` (0.0)."""
+    the generator) and the bop reader's ``image_id`` (0), ``obj_id`` (1), ``visib_fract_min`` (0.0).
+
+    ``set`` (None), e.g. ``die40/test/1``: a scene of ``moomins.synth.sets``, whose definition
+    then replaces object, instances, width, height, seed and options (options must stay empty)."""
     cfg = to_dict(cfg)
     options = cfg.get("options") or {}
     if not isinstance(options, Mapping):
         raise ConfigError(f"data.options must be a mapping of generator options, got {options!r}")
     cache_dir = get_str(cfg, "cache_dir", None)
+    set_name = get_str(cfg, "set", None)
+    if set_name is not None:
+        if options:
+            raise ConfigError(f"data.set={set_name} defines the whole scene; leave data.options empty")
+        spec = _set_scene(set_name)
+    else:
+        spec = dict(obj=get_str(cfg, "object", "die"), instances=get_int(cfg, "instances", 20, minimum=1),
+                    width=get_int(cfg, "width", 320, minimum=1), height=get_int(cfg, "height", 240, minimum=1),
+                    seed=get_int(cfg, "seed", 0), options=dict(options))
     scene_dir = ensure_synthetic_scene(
-        obj=get_str(cfg, "object", "die"),
-        instances=get_int(cfg, "instances", 20, minimum=1),
-        width=get_int(cfg, "width", 320, minimum=1),
-        height=get_int(cfg, "height", 240, minimum=1),
-        seed=get_int(cfg, "seed", 0),
-        cache_dir=Path(cache_dir).expanduser() if cache_dir else default_cache_dir(),
-        options=dict(options),
-    )
+        cache_dir=Path(cache_dir).expanduser() if cache_dir else default_cache_dir(), **spec)
     return read_bop_scene(scene_dir, image_id=get_int(cfg, "image_id", 0, minimum=0),
                           obj_id=get_int(cfg, "obj_id", 1, minimum=0),
                           visib_fract_min=get_float(cfg, "visib_fract_min", 0.0, low=0.0, high=1.0))
@@ -93,6 +99,17 @@ def ensure_synthetic_scene(obj: str, instances: int, width: int, height: int, se
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return _scene_dir(out)
+
+
+def _set_scene(name: str) -> dict[str, Any]:
+    """``ensure_synthetic_scene``'s arguments for the set scene ``name``."""
+    try:
+        sets = importlib.import_module("moomins.synth.sets")
+    except ImportError:
+        raise BackendUnavailableError(f"data.set={name} needs moomins.synth.sets, which this install lacks") from None
+    options = dict(sets.scene(name).options)
+    return dict(obj=options.pop("object"), instances=options.pop("instances"), width=options.pop("width"),
+                height=options.pop("height"), seed=options.pop("seed"), options=options)
 
 
 def _scene_dir(out: Path) -> Path:

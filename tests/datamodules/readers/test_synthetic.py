@@ -12,6 +12,7 @@ import pytest
 from moomins.datamodules.readers import load_scene
 from moomins.datamodules.readers.synthetic import cache_key, default_cache_dir
 from moomins.errors import BackendUnavailableError
+from moomins.synth import sets
 from tests.data.fixtures import write_bop_scene
 
 
@@ -90,3 +91,31 @@ def test_real_generator_scene_matches_the_gt_mesh_after_downscale(tmp_path: Path
             ious.append((projected & mask).sum() / (projected | mask).sum())
         # Objects of a few hundred pixels (close camera): boundary rounding costs a few %.
         assert min(ious) > (0.98 if factor == 1 else 0.85) and np.mean(ious) > (0.99 if factor == 1 else 0.9)
+
+
+def test_a_set_scene_is_generated_with_the_set_s_definition(tmp_path: Path, fake_synth: list[dict],
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "moomins.synth.sets", sets)  # beside the fake generator
+    cfg = {"reader": "synthetic", "cache_dir": str(tmp_path), "object": "box", "instances": 3,
+           "set": "die8/test/01_p15-studio-d660-t20"}
+    scene = load_scene(cfg)
+    (call,) = fake_synth
+    wanted = dict(sets.scene("die8/test/1").options)
+    assert (call["obj"], call["instances"], call["width"], call["height"], call["seed"]) == \
+        ("die", 8, 640, 480, 222)
+    assert call["options"] == {k: v for k, v in wanted.items()
+                               if k not in ("object", "instances", "width", "height", "seed")}
+    assert (scene.width, scene.height) == (640, 480)
+    load_scene({**cfg, "set": "die8/test/1"})  # by index: the same cache entry
+    assert len(fake_synth) == 1
+
+
+def test_a_set_scene_takes_no_options_and_must_exist(tmp_path: Path) -> None:
+    from moomins.errors import ConfigError
+
+    base = {"reader": "synthetic", "cache_dir": str(tmp_path)}
+    with pytest.raises(ConfigError, match="leave data.options empty"):
+        load_scene({**base, "set": "die40/dev/0", "options": {"spp": 4}})
+    with pytest.raises(ConfigError, match="unknown set scene 'die40/dev/7'"):
+        load_scene({**base, "set": "die40/dev/7"})
+    assert list(tmp_path.iterdir()) == []

@@ -282,7 +282,7 @@ def _render(items: list[SetScene], root: Path) -> int:
     index = write_index(root)
     total = 0.0
     for sc in items:
-        folder, seconds = ensure(sc, root)
+        _, seconds = ensure(sc, root)
         total += seconds or 0.0
         state = "reused" if seconds is None else f"rendered in {seconds:.1f} s"
         print(f"{sc.name:44s} {state}", flush=True)

@@ -54,6 +54,8 @@ class SyntheticDataConfig:
     downscale: int = 1
     # extra generator options (spp, camera distance, tilt, lighting)
     options: dict[str, Any] = field(default_factory=dict)
+    # a scene of the generator's named sets instead (e.g. die40/test/1; python -m moomins.synth.sets --list)
+    set: Optional[str] = None
 
 
 DATA_SCHEMAS: dict[str, type] = {"bop": BopDataConfig, "folder": FolderDataConfig, "synthetic": SyntheticDataConfig}

@@ -1,4 +1,4 @@
-# Zero-shot initialisation from the masked instances (moomins/init/sfm.py): keypoints of
+# Zero-shot initialisation from the masked instances (moomins/init/sfm/initialiser.py): keypoints of
 # upsampled instance crops, matches gated by the colour layout around each keypoint,
 # COLMAP mapping keeping every model, depth flips resolved by visibility, PnP registration
 # and model merging, best guesses (flagged) for the rest.
@@ -8,7 +8,7 @@ defaults:
   - _self_
 
 name: sfm
-features:                 # moomins/init/features.py
+features:                 # moomins/init/sfm/features.py
   target_size: 150.0      # object size (px) after upsampling the crop
   max_upsample: 6.0
   contrast: 0.015         # SIFT contrastThreshold (upsampled crops are smooth)
@@ -24,14 +24,14 @@ features:                 # moomins/init/features.py
   tilt_angles: 4          # ... along this many directions, so that faces inclined by ~60 deg
   tilt_max_keypoints: 250 #     match the same faces seen frontally in other instances
   duplicate_px: 1.0       # keypoints of different views this close are one location
-matching:                 # moomins/init/matching.py
+matching:                 # moomins/init/sfm/matching.py
   ratio: 0.9
   mutual: true
   context_max: 10.0       # RMS chroma difference of the colour layouts (Lab units); null: off
   colour_max: null        # mean colour at the keypoint (Lab units); null: off
   min_matches: 8
   duplicate_px: 1.0
-mapper:                   # moomins/init/colmap.py (each change documented there)
+mapper:                   # moomins/init/sfm/colmap.py (each change documented there)
   min_model_size: 3
   init_min_num_inliers: 30
   abs_pose_min_num_inliers: 12
@@ -42,7 +42,7 @@ mapper_runs: 6            # mapping runs (seeds seed, seed+1, ...) until one pas
 stop_quality: 0.95        # ... the visibility test: max(front, 1 - front) of its largest model
 flip:
   margin: 0.1             # |front fraction - 0.5| above this decides by visibility
-pnp:                      # moomins/init/pnp.py
+pnp:                      # moomins/init/sfm/pnp.py
   ratio: 0.85
   context_max: 10.0
   max_error: 3.0

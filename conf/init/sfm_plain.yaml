@@ -1,4 +1,4 @@
-# The paper's SfM step as COLMAP runs it (moomins/init/plain.py): J masked full images, one
+# The paper's SfM step as COLMAP runs it (moomins/init/sfm/colmap_baseline.py): J masked full images, one
 # shared PINHOLE camera with fixed K, COLMAP SIFT, exhaustive matching, incremental mapping,
 # the largest model. Changed from COLMAP's defaults: fixed intrinsics (focal length,
 # principal point, extra parameters not refined), one camera, one thread and the run's seed.

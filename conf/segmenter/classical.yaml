@@ -1,6 +1,6 @@
 # Offline instance segmentation of objects on a plain support (no learned weights):
 # robust background colour field, shadow rejection, morphology, convex completion,
-# watershed for touching instances, fragments rejected. See moomins/init/classical.py.
+# watershed for touching instances, fragments rejected. See moomins/init/segmentation/classical.py.
 # The keys and their types: moomins/configs/initialisation.py (base_classical); the values are here.
 defaults:
   - base_classical

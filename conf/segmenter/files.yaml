@@ -1,5 +1,5 @@
 # Masks from files: a folder of PNGs (one per instance), a label PNG (0 = background) or a
-# COCO JSON (RLE or polygons). See moomins/init/mask_files.py.
+# COCO JSON (RLE or polygons). See moomins/init/segmentation/files.py.
 # The keys and their types: moomins/configs/initialisation.py (base_files); the values are here.
 defaults:
   - base_files

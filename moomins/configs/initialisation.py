@@ -38,7 +38,7 @@ class MetricScaleConfig:
 
 @dataclass
 class SfmFeaturesConfig:
-    """``init.features`` (moomins/init/features.py)."""
+    """``init.features`` (moomins/init/sfm/features.py)."""
 
     target_size: float = MISSING
     max_upsample: float = MISSING
@@ -59,7 +59,7 @@ class SfmFeaturesConfig:
 
 @dataclass
 class SfmMatchingConfig:
-    """``init.matching`` (moomins/init/matching.py)."""
+    """``init.matching`` (moomins/init/sfm/matching.py)."""
 
     ratio: float = MISSING
     mutual: bool = MISSING
@@ -71,7 +71,7 @@ class SfmMatchingConfig:
 
 @dataclass
 class SfmMapperConfig:
-    """``init.mapper`` (moomins/init/colmap.py)."""
+    """``init.mapper`` (moomins/init/sfm/colmap.py)."""
 
     min_model_size: int = MISSING
     init_min_num_inliers: int = MISSING
@@ -90,7 +90,7 @@ class SfmFlipConfig:
 
 @dataclass
 class SfmPnPConfig:
-    """``init.pnp`` (moomins/init/pnp.py)."""
+    """``init.pnp`` (moomins/init/sfm/pnp.py)."""
 
     ratio: float = MISSING
     context_max: Optional[float] = MISSING
@@ -103,7 +103,7 @@ class SfmPnPConfig:
 
 @dataclass
 class SfmInitConfig:
-    """``init=sfm``: zero-shot initialisation from the masked instances (moomins/init/sfm.py)."""
+    """``init=sfm``: zero-shot initialisation from the masked instances (moomins/init/sfm/initialiser.py)."""
 
     name: str = "sfm"
     features: SfmFeaturesConfig = field(default_factory=SfmFeaturesConfig)
@@ -121,7 +121,7 @@ class SfmInitConfig:
 
 @dataclass
 class SfmPlainInitConfig:
-    """``init=sfm_plain``: the paper's SfM step as COLMAP runs it (moomins/init/plain.py)."""
+    """``init=sfm_plain``: the paper's SfM step as COLMAP runs it (moomins/init/sfm/colmap_baseline.py)."""
 
     name: str = "sfm_plain"
     sift: dict[str, Any] = MISSING  # COLMAP SiftExtractionOptions overrides
@@ -151,7 +151,7 @@ class FilesSegmenterConfig:
 
 @dataclass
 class ClassicalSegmenterConfig:
-    """``segmenter=classical``: offline segmentation of objects on a plain support (moomins/init/classical.py)."""
+    """``segmenter=classical``: offline segmentation of objects on a plain support (moomins/init/segmentation/classical.py)."""
 
     name: str = "classical"
     threshold: float = MISSING

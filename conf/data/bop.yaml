@@ -1,5 +1,5 @@
 # A BOP scene folder (single-sensor or XYZ-IBD multi-sensor layout); the keys and their
-# defaults are in moomins/configs/data.py::BopDataConfig (data.scene_dir is required).
+# defaults are in moomins/datamodules/readers/bop.py::BopOptions (data.scene_dir is required).
 defaults:
   - base_bop
   - _self_

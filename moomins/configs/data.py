@@ -1,7 +1,10 @@
-"""The ``data`` group: one schema per scene reader, the only home of the readers' config defaults.
+"""The ``data`` group: one schema per scene reader.
 
-``conf/data/NAME.yaml`` starts from ``base_NAME`` (:mod:`moomins.configs.store`). The readers
-(:mod:`moomins.datamodules.readers`) receive the composed mapping, as plain values.
+``conf/data/NAME.yaml`` starts from ``base_NAME`` (:mod:`moomins.configs.store`). The schemas of
+``bop`` and ``folder`` are the options classes their readers convert their mapping to
+(:mod:`moomins.datamodules.readers`), so each key's default has one home, beside the code that
+reads it. ``synthetic``'s schema is still defined here; its reader reads the same defaults by
+hand (``readers/synthetic.py``).
 """
 
 from __future__ import annotations
@@ -9,36 +12,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-from omegaconf import MISSING
+from moomins.datamodules.readers.bop import BopOptions
+from moomins.datamodules.readers.folder import FolderOptions
+from moomins.datamodules.readers.options import ReaderOptions
 
 
 @dataclass
-class BopDataConfig:
-    """``data=bop``: a BOP scene folder (single-sensor or XYZ-IBD multi-sensor layout)."""
-
-    reader: str = "bop"
-    scene_dir: str = MISSING
-    image_id: int = 0
-    obj_id: int = 1
-    sensor: str = "auto"  # auto | single | xyz
-    visib_fract_min: float = 0.0  # instances less visible than this are left out
-    models_dir: Optional[str] = None  # None: scene_dir/models, then the dataset's models folder
-    masks: str = "gt"  # masks from mask/ (amodal) + mask_visib/ (visible)
-    downscale: int = 1  # integer factor; K is scaled with the pixel-centre convention
-
-
-@dataclass
-class FolderDataConfig:
-    """``data=folder``: the user's own photo, image.(png|jpg) + camera.(json|yaml) [+ masks/ [+ amodal/]]."""
-
-    reader: str = "folder"
-    dir: str = MISSING
-    image: Optional[str] = None  # None: the folder's image.(png|jpg)
-    downscale: int = 1
-
-
-@dataclass
-class SyntheticDataConfig:
+class SyntheticDataConfig(ReaderOptions):
     """``data=synthetic``: a scene made by moomins.synth, generated into a cache folder once and reused."""
 
     reader: str = "synthetic"
@@ -51,11 +31,10 @@ class SyntheticDataConfig:
     image_id: int = 0
     obj_id: int = 1
     visib_fract_min: float = 0.0
-    downscale: int = 1
     # extra generator options (spp, camera distance, tilt, lighting)
     options: dict[str, Any] = field(default_factory=dict)
 
 
-DATA_SCHEMAS: dict[str, type] = {"bop": BopDataConfig, "folder": FolderDataConfig, "synthetic": SyntheticDataConfig}
+DATA_SCHEMAS: dict[str, type] = {"bop": BopOptions, "folder": FolderOptions, "synthetic": SyntheticDataConfig}
 
-__all__ = ["BopDataConfig", "FolderDataConfig", "SyntheticDataConfig", "DATA_SCHEMAS"]
+__all__ = ["BopOptions", "FolderOptions", "SyntheticDataConfig", "DATA_SCHEMAS"]

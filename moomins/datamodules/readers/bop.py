@@ -24,9 +24,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import numpy as np
+from omegaconf import MISSING
 
 from moomins.errors import ConfigError, SceneError
 from moomins.registry import SCENE_READERS
@@ -36,7 +37,7 @@ from .bop_models import load_object_model
 from .files import find_image, read_json, require_dir
 from .images import image_size, read_image, read_mask
 from .masks import repair_gt_masks
-from .options import get_float, get_int, get_str, to_dict
+from .options import ReaderOptions, check_not_empty, check_range, to_schema
 
 _SCENE_HINT = ("set data.scene_dir to a BOP scene folder (one holding scene_camera.json or "
                "scene_camera_xyz.json, scene_gt.json, rgb/ or gray/ and mask_visib/)")
@@ -92,34 +93,46 @@ def resolve_layout(scene_dir: Path, sensor: str) -> BopLayout:
     raise SceneError(f"missing file {scene_dir / 'scene_camera.json'}: {_SCENE_HINT}")
 
 
+@dataclass
+class BopOptions(ReaderOptions):
+    """``data=bop``: a BOP scene folder (the module docstring says how each key is read)."""
+
+    reader: str = "bop"
+    scene_dir: str = MISSING
+    image_id: int = 0
+    obj_id: int = 1
+    sensor: str = "auto"  # auto | single | xyz
+    visib_fract_min: float = 0.0  # instances less visible than this are left out
+    models_dir: Optional[str] = None  # None: scene_dir/models, then the dataset's models folder
+    masks: str = "gt"  # masks from mask/ (amodal) + mask_visib/ (visible)
+
+
 @SCENE_READERS.register("bop")
 def read_bop(cfg: Mapping[str, Any]) -> MultiInstanceScene:
-    """Scene reader for the config keys ``scene_dir`` (required), ``image_id`` (0), ``obj_id`` (1),
-    ``sensor`` ("auto"), ``visib_fract_min`` (0.0), ``models_dir`` (None: search), ``masks`` ("gt")."""
-    cfg = to_dict(cfg)
-    masks = get_str(cfg, "masks", "gt")
-    if masks != "gt":
-        raise ConfigError(f"data.masks={masks!r} is not supported by the bop reader; use "
+    """Scene reader for the keys of :class:`BopOptions`."""
+    options = to_schema(cfg, BopOptions, "data")
+    for key in ("scene_dir", "sensor", "models_dir"):
+        check_not_empty(f"data.{key}", getattr(options, key))
+    if options.masks != "gt":
+        raise ConfigError(f"data.masks={options.masks!r} is not supported by the bop reader; use "
                           "data.masks=gt (mask/ and mask_visib/)")
-    return read_bop_scene(
-        scene_dir=get_str(cfg, "scene_dir"),
-        image_id=get_int(cfg, "image_id", 0, minimum=0),
-        obj_id=get_int(cfg, "obj_id", 1, minimum=0),
-        sensor=get_str(cfg, "sensor", "auto"),
-        visib_fract_min=get_float(cfg, "visib_fract_min", 0.0, low=0.0, high=1.0),
-        models_dir=get_str(cfg, "models_dir", None),
-    )
+    check_range("data.image_id", options.image_id, 0)
+    check_range("data.obj_id", options.obj_id, 0)
+    check_range("data.visib_fract_min", options.visib_fract_min, 0.0, 1.0)
+    return read_bop_scene(options.scene_dir, options.image_id, options.obj_id, options.sensor,
+                          options.visib_fract_min, options.models_dir)
 
 
 def read_bop_scene(
     scene_dir: str | Path,
-    image_id: int = 0,
-    obj_id: int = 1,
-    sensor: str = "auto",
-    visib_fract_min: float = 0.0,
-    models_dir: str | Path | None = None,
+    image_id: int = BopOptions.image_id,
+    obj_id: int = BopOptions.obj_id,
+    sensor: str = BopOptions.sensor,
+    visib_fract_min: float = BopOptions.visib_fract_min,
+    models_dir: str | Path | None = BopOptions.models_dir,
 ) -> MultiInstanceScene:
-    """Read image ``image_id`` of the BOP scene ``scene_dir`` with the instances of ``obj_id``."""
+    """Read image ``image_id`` of the BOP scene ``scene_dir`` with the instances of ``obj_id``
+    (the defaults are :class:`BopOptions`')."""
     scene_dir = require_dir(scene_dir, "BOP scene folder", _SCENE_HINT)
     layout = resolve_layout(scene_dir, sensor)
     notes: list[str] = []

@@ -16,10 +16,12 @@ masks are undistorted (K unchanged). Units are "unknown" unless the camera file 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import numpy as np
+from omegaconf import MISSING
 
 from moomins.errors import ConfigError, SceneError
 from moomins.registry import SCENE_READERS
@@ -28,7 +30,7 @@ from moomins.scene import MultiInstanceScene
 from .camera import find_camera_file, read_camera, undistort_image, undistort_maps, undistort_masks
 from .files import find_image, require_dir, require_file
 from .images import image_size, read_image, read_label_image, read_mask
-from .options import get_str, to_dict
+from .options import ReaderOptions, check_not_empty, to_schema
 
 _HINT = ("set data.dir to a folder holding image.png (or image.jpg) and camera.json "
          "(or camera.yaml), optionally masks/ and amodal/")
@@ -36,14 +38,25 @@ MASK_EXTENSION = ".png"  # masks must be lossless: JPEG noise would move their b
 LABEL_FILE = "labels.png"
 
 
+@dataclass
+class FolderOptions(ReaderOptions):
+    """``data=folder``: the user's own photo (the module docstring gives the folder's layout)."""
+
+    reader: str = "folder"
+    dir: str = MISSING
+    image: Optional[str] = None  # None: the folder's image.(png|jpg)
+
+
 @SCENE_READERS.register("folder")
 def read_folder(cfg: Mapping[str, Any]) -> MultiInstanceScene:
-    """Scene reader for the config keys ``dir`` (required) and ``image`` (None: image.png/.jpg)."""
-    cfg = to_dict(cfg)
-    return read_folder_scene(get_str(cfg, "dir"), get_str(cfg, "image", None))
+    """Scene reader for the keys of :class:`FolderOptions`."""
+    options = to_schema(cfg, FolderOptions, "data")
+    check_not_empty("data.dir", options.dir)
+    check_not_empty("data.image", options.image)
+    return read_folder_scene(options.dir, options.image)
 
 
-def read_folder_scene(folder: str | Path, image_name: str | None = None) -> MultiInstanceScene:
+def read_folder_scene(folder: str | Path, image_name: str | None = FolderOptions.image) -> MultiInstanceScene:
     """Read the photo, camera and masks of ``folder`` (see the module docstring)."""
     folder = require_dir(folder, "scene folder", _HINT)
     image_path = _find_photo(folder, image_name)

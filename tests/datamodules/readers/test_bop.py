@@ -174,14 +174,22 @@ def test_bop_reader_repairs_a_one_pixel_overlap(tmp_path: Path) -> None:
 def test_config_keys_and_errors(tmp_path: Path) -> None:
     fx = write_bop_scene(tmp_path, image_id=3)
     scene = load_scene({"reader": "bop", "scene_dir": str(fx.scene_dir), "image_id": 3, "obj_id": 1,
-                        "sensor": "auto", "visib_fract_min": 0.0, "models_dir": None, "masks": "gt",
-                        "unrelated_datamodule_key": 5})
+                        "sensor": "auto", "visib_fract_min": 0.0, "models_dir": None, "masks": "gt"})
     assert scene.J == 4
+    # a plain dict goes through the schema too: an unknown key is named with the known ones
+    with pytest.raises(ConfigError, match=r"'data\.unrelated_key'.*'visib_fract_min'"):
+        load_scene({"reader": "bop", "scene_dir": str(fx.scene_dir), "unrelated_key": 5})
     with pytest.raises(ConfigError, match="data.masks"):
         load_scene({"reader": "bop", "scene_dir": str(fx.scene_dir), "masks": "sam3"})
     with pytest.raises(ConfigError, match="data.scene_dir is required"):
         load_scene({"reader": "bop", "scene_dir": "???"})
     with pytest.raises(ConfigError, match="data.image_id must be"):
         load_scene({"reader": "bop", "scene_dir": str(fx.scene_dir), "image_id": "x"})
+    with pytest.raises(ConfigError, match=r"data.image_id must be >= 0, got -1"):
+        load_scene({"reader": "bop", "scene_dir": str(fx.scene_dir), "image_id": -1})
+    with pytest.raises(ConfigError, match=r"data.visib_fract_min must lie in \[0.0, 1.0\]"):
+        load_scene({"reader": "bop", "scene_dir": str(fx.scene_dir), "visib_fract_min": 2.0})
+    with pytest.raises(ConfigError, match="data.scene_dir must be a non-empty string"):
+        load_scene({"reader": "bop", "scene_dir": ""})
     with pytest.raises(SceneError, match=r"scene_camera\.json has no entry for image 0 \(images: 3\)"):
         load_scene({"reader": "bop", "scene_dir": str(fx.scene_dir), "image_id": 0})

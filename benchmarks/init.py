@@ -27,7 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from omegaconf import OmegaConf  # noqa: E402
+from hydra import compose, initialize_config_dir  # noqa: E402
 
 from moomins.datamodules.readers import load_scene  # noqa: E402
 from moomins.datamodules.readers.synthetic import default_cache_dir, ensure_synthetic_scene  # noqa: E402
@@ -36,7 +36,8 @@ from moomins.train import CONFIG_DIR  # noqa: E402
 
 
 def run_one(method: str, scene, seed: int) -> dict:
-    cfg = OmegaConf.load(Path(CONFIG_DIR) / "init" / f"{method}.yaml")
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        cfg = compose("train", overrides=[f"init={method}"]).init  # as `python -m moomins.train init=...`
     wall, cpu = time.time(), time.process_time()
     init = INITIALISERS.get(method)(scene, cfg, seed)
     wall, cpu = time.time() - wall, time.process_time() - cpu

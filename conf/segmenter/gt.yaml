@@ -1,5 +1,5 @@
-# Use the masks the scene reader loaded (ground truth for BOP and synthetic scenes).
-# The keys and their types: moomins/configs/initialisation.py (base_gt); the values are here.
+# Use the masks the scene reader loaded (ground truth for BOP and synthetic scenes); no key but
+# the name (moomins/init/segmentation/segmenters.py::GtOptions).
 defaults:
   - base_gt
   - _self_

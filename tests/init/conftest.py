@@ -29,16 +29,12 @@ def die_scene(die_scene_dir: Path) -> Any:
     return load_scene({"reader": "bop", "scene_dir": str(die_scene_dir), "image_id": 0, "obj_id": 1})
 
 
-def init_config(name: str, **overrides: Any) -> Any:
-    """conf/init/NAME.yaml with dotted-key overrides."""
-    from omegaconf import OmegaConf
+def init_config(name: str, *overrides: str) -> Any:
+    """The ``init`` node of ``init=NAME`` composed like the command line (its schema's defaults,
+    conf/init/NAME.yaml's values), with command-line overrides such as ``init.mapper_runs=1``."""
+    from tests.conftest import compose_config
 
-    from moomins.train import CONFIG_DIR
-
-    cfg = OmegaConf.load(Path(CONFIG_DIR) / "init" / f"{name}.yaml")
-    for key, value in overrides.items():
-        OmegaConf.update(cfg, key, value)
-    return cfg
+    return compose_config([f"init={name}", *overrides]).init
 
 
 @pytest.fixture(scope="session")

@@ -4,23 +4,39 @@ The paper's protocol for XYZ1-5 and its convergence study (Sec. 5.3-5.4): every 
 rotation is perturbed by EXACTLY ``rot_deg`` degrees about a uniformly random axis, and its
 translation by EXACTLY ``trans`` scene units in a uniformly random direction; the geometry is
 a sphere of ``radius`` about the object origin: a number, ``diameter`` (half the GT model's
-diameter; used when the key is absent) or ``silhouette`` (conf/init/gt_noise.yaml's default:
-the sphere whose images match the instances' mask areas at their initial depths, see
-``silhouette_radius``), times ``radius_scale``.
+diameter) or ``silhouette`` (the default: the sphere whose images match the instances' mask
+areas at their initial depths, see ``silhouette_radius``), times ``radius_scale``. The keys and
+their defaults: :class:`GtNoiseOptions`.
 """
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from dataclasses import dataclass
+from typing import Any, Mapping, Optional, Union
 
 import numpy as np
 import torch
 
+from moomins.datamodules.readers.options import to_schema
 from moomins.errors import ConfigError
 from moomins.geometry import random_rotations_exact_angle, random_unit_vectors
 from moomins.init.base import Initialisation
 from moomins.registry import INITIALISERS
 from moomins.scene import MultiInstanceScene
+
+
+@dataclass
+class GtNoiseOptions:
+    """``init=gt_noise``; the paper's XYZ protocol is 5 deg / 30 mm."""
+
+    name: str = "gt_noise"
+    rot_deg: float = 5.0  # exact rotation noise (degrees, about a uniformly random axis)
+    trans: float = 30.0  # exact translation noise (scene units, in a uniformly random direction)
+    trans_rel: Optional[float] = None  # if set: trans = trans_rel x the median camera distance
+    radius: Union[int, float, str] = "silhouette"  # sphere radius: a number | diameter | silhouette
+    # x the radius above (a low-opacity sphere a little inside the silhouette places the painted
+    # texture better; see conf/experiment/demo.yaml)
+    radius_scale: float = 1.0
 
 
 def perturb_poses(
@@ -63,34 +79,39 @@ def silhouette_radius(scene: MultiInstanceScene, t: np.ndarray) -> float:
     return float(np.percentile(radii, 75))
 
 
-@INITIALISERS.register("gt_noise")
-def gt_noise_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any], seed: int = 0) -> Initialisation:
-    """Noisy ground truth + sphere (see the module docstring). Needs GT poses in the scene."""
-    if scene.gt_R is None or scene.gt_t is None:
-        raise ConfigError(
-            f"init=gt_noise needs ground-truth poses, and {scene.source} has none; use init=sfm"
-        )
-    trans = cfg.get("trans")
-    if cfg.get("trans_rel") is not None:
-        # A fraction of the camera distance (the demo's "5 % of the camera distance").
-        trans = float(cfg["trans_rel"]) * float(np.median(scene.gt_t[:, 2]))
-    if trans is None or float(trans) < 0 or float(cfg.get("rot_deg", 0)) < 0:
-        raise ConfigError(f"init.rot_deg and init.trans must be >= 0, got {cfg.get('rot_deg')}, {trans}")
-    R, t = perturb_poses(np.asarray(scene.gt_R, float), np.asarray(scene.gt_t, float),
-                         float(cfg.get("rot_deg", 5.0)), float(trans), seed)
-    radius = cfg.get("radius") or "diameter"
+def _sphere_radius(scene: MultiInstanceScene, t: np.ndarray, options: GtNoiseOptions) -> float:
+    """The sphere's radius for the initial translations ``t`` (J,3): ``radius`` x ``radius_scale``."""
+    radius = options.radius
     if radius == "silhouette":
         radius = silhouette_radius(scene, t)
     elif radius == "diameter":
         radius = _model_radius(scene)
     elif not isinstance(radius, (int, float)) or float(radius) <= 0:
         raise ConfigError(f"init.radius must be a positive number, diameter or silhouette; got {radius!r}")
-    scale = float(cfg.get("radius_scale", 1.0))
-    if not scale > 0:
-        raise ConfigError(f"init.radius_scale must be > 0, got {scale}")
-    radius = float(radius) * scale
+    if not options.radius_scale > 0:
+        raise ConfigError(f"init.radius_scale must be > 0, got {options.radius_scale}")
+    return float(radius) * options.radius_scale
+
+
+@INITIALISERS.register("gt_noise")
+def gt_noise_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any] | None,
+                            seed: int = 0) -> Initialisation:
+    """Noisy ground truth + sphere (see the module docstring). Needs GT poses in the scene."""
+    options = to_schema(cfg, GtNoiseOptions, "init")
+    if scene.gt_R is None or scene.gt_t is None:
+        raise ConfigError(
+            f"init=gt_noise needs ground-truth poses, and {scene.source} has none; use init=sfm"
+        )
+    trans = options.trans
+    if options.trans_rel is not None:
+        # A fraction of the camera distance (the demo's "5 % of the camera distance").
+        trans = options.trans_rel * float(np.median(scene.gt_t[:, 2]))
+    if trans < 0 or options.rot_deg < 0:
+        raise ConfigError(f"init.rot_deg and init.trans must be >= 0, got {options.rot_deg}, {trans}")
+    R, t = perturb_poses(np.asarray(scene.gt_R, float), np.asarray(scene.gt_t, float),
+                         options.rot_deg, trans, seed)
+    radius = _sphere_radius(scene, t, options)
     return Initialisation(
-        R=R, t=t, geometry="sphere", radius=float(radius), center=np.zeros(3), units=scene.units,
-        report={"name": "gt_noise", "rot_deg": float(cfg.get("rot_deg", 5.0)), "trans": float(trans),
-                "radius": float(radius)},
+        R=R, t=t, geometry="sphere", radius=radius, center=np.zeros(3), units=scene.units,
+        report={"name": "gt_noise", "rot_deg": options.rot_deg, "trans": float(trans), "radius": radius},
     )

@@ -29,64 +29,45 @@ settings work at any resolution. Everything here is numpy / OpenCV / scikit-imag
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Mapping
 
 import cv2
 import numpy as np
 from scipy import ndimage
 
-from moomins.errors import SceneError
+from moomins.datamodules.readers.options import to_schema
+from moomins.errors import ConfigError, SceneError
 from moomins.init.colour import to_lab
 
 
 @dataclass
 class ClassicalOptions:
-    """Settings of :func:`segment_classical` (config keys of ``conf/segmenter/classical.yaml``).
+    """``segmenter=classical``: the settings of :func:`segment_classical` (its steps: the module docstring)."""
 
-    threshold: Mahalanobis distance (robust sigmas) above which a pixel differs from the support.
-    shadow_angle: a pixel darker than the support whose RGB direction is within this many
-        degrees of the support's is shadow-like (0: no shadow handling) ...
-    shadow_darkest: ... unless it has less than this fraction of the support's brightness.
-    border: width of the border strip that seeds the background fit, as a fraction of min(H, W).
-    poly_degree: degree of the background colour field (0: one colour).
-    open_px, close_px: radii of the opening / closing, pixels at 640 px width (scaled).
-    refine_boundary: estimate the coverage of silhouette pixels (step 4).
-    split: split touching instances with a watershed.
-    split_area: a component larger than this many median areas is split.
-    split_solidity: a component whose area / convex-hull area is below this is split.
-    min_area: components smaller than this fraction of the median area are fragments.
-    max_area: components larger than this many median areas after splitting are reported
-        (kept: one may be a group the watershed could not separate).
-    min_pixels: absolute lower bound on an instance's area.
-    """
-
-    threshold: float = 6.0
+    name: str = "classical"
+    threshold: float = 6.0  # robust sigmas from the support colour that make a pixel foreground
+    # a pixel darker than the support whose RGB direction is within this many degrees of the
+    # support's is shadow-like (0: no shadow handling) ...
     shadow_angle: float = 2.0
-    shadow_darkest: float = 0.3
-    border: float = 0.02
-    poly_degree: int = 2
-    open_px: float = 1.0
-    close_px: float = 2.0
-    refine_boundary: bool = False
-    split: bool = True
-    split_area: float = 1.6
-    split_solidity: float = 0.88
-    min_area: float = 0.2
+    shadow_darkest: float = 0.3  # ... unless it has less than this fraction of the support's brightness
+    border: float = 0.02  # border strip seeding the background fit (fraction of min(H, W))
+    poly_degree: int = 2  # background colour field: polynomial degree in (u, v) (0: one colour)
+    open_px: float = 1.0  # opening radius, px at 640 px width (scaled)
+    close_px: float = 2.0  # closing radius, px at 640 px width (scaled)
+    refine_boundary: bool = False  # re-decide silhouette pixels by estimated coverage (step 4)
+    split: bool = True  # watershed split of touching instances
+    split_area: float = 1.6  # split components larger than this many median areas ...
+    split_solidity: float = 0.88  # ... or less convex than this (area / convex-hull area)
+    min_area: float = 0.2  # fragments: smaller than this fraction of the median area
+    # components larger than this many median areas after splitting are reported (kept: one
+    # may be a group the watershed could not separate)
     max_area: float = 3.0
-    min_pixels: int = 20
+    min_pixels: int = 20  # absolute lower bound on an instance's area
 
     @classmethod
-    def from_config(cls, cfg: Any) -> "ClassicalOptions":
-        """Options from a mapping (unknown keys other than ``name`` are an error)."""
-        from moomins.errors import ConfigError
-
-        values = {k: v for k, v in dict(cfg or {}).items() if k not in ("name", "_target_")}
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise ConfigError(f"unknown segmenter.{unknown[0]} for segmenter=classical; known keys: "
-                              f"{', '.join(sorted(known))}")
-        options = cls(**values)
+    def from_config(cls, cfg: Mapping[str, Any] | None) -> "ClassicalOptions":
+        """The options of the ``segmenter`` mapping ``cfg`` (unknown keys and bad ranges are errors)."""
+        options = to_schema(cfg, cls, "segmenter")
         if options.threshold <= 0 or options.min_area < 0 or options.split_area <= 1:
             raise ConfigError("segmenter.threshold must be > 0, min_area >= 0 and split_area > 1")
         return options

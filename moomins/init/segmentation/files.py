@@ -1,6 +1,6 @@
 """Instance masks from files: a PNG per instance, a label image, or COCO run-length JSON.
 
-Formats (``segmenter=files``, key ``path``):
+Formats (``segmenter=files``, key ``path``; the keys: :class:`FilesOptions`):
 
 - a folder of PNGs: one mask per instance, sorted by name; instance ids are the positions in
   that order (a folder holding only ``labels.png`` is a label image);
@@ -19,11 +19,25 @@ the last group, runs after the second stored as differences to the run two befor
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
+
 import numpy as np
+from omegaconf import MISSING
 
 from moomins.datamodules.readers.images import read_label_image, read_mask
 from moomins.errors import SceneError
+
+
+@dataclass
+class FilesOptions:
+    """``segmenter=files``: masks from files."""
+
+    name: str = "files"
+    path: str = MISSING  # folder | labels.png | masks.json
+    amodal: Optional[str] = None  # optional amodal masks, same format and order
+    image_id: Optional[int] = None  # COCO: keep only the annotations of this image_id
 
 
 def decode_rle_counts(counts: str | bytes) -> list[int]:

@@ -6,20 +6,36 @@ device=...)``, ``Sam3Processor(model, confidence_threshold=...)``, ``state =
 processor.set_image(PIL image)``, ``out = processor.set_text_prompt(state=state, prompt=...)``
 with ``out["masks"]`` (N, 1, H, W), ``out["scores"]`` (N,). The prompt is a rough description
 of the object (the paper has a multimodal LLM write it; here it is the config key ``prompt``).
+The keys: :class:`Sam3Options`.
 """
 
 from __future__ import annotations
 
 import importlib
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
+from omegaconf import MISSING
 
 from moomins.errors import BackendUnavailableError, ConfigError
 from moomins.init.colour import to_rgb8
 
 ALTERNATIVES = "segmenter=classical (no weights) or segmenter=files (masks from files)"
+
+
+@dataclass
+class Sam3Options:
+    """``segmenter=sam3``: SAM 3 prompted with a text description, from a local checkpoint."""
+
+    name: str = "sam3"
+    prompt: str = MISSING  # e.g. "a twelve-sided die"
+    # path to the SAM 3 checkpoint file (None: run_sam3 says where to get one, or what else to use)
+    checkpoint: Optional[str] = MISSING
+    device: str = "auto"  # auto | cpu | cuda
+    confidence: float = 0.5  # SAM 3 detection score threshold
+    min_pixels: int = 20  # masks smaller than this are fragments
 
 
 def _load_api() -> tuple[Any, Any]:
@@ -39,9 +55,9 @@ def _as_numpy(value: Any) -> np.ndarray:
     return np.asarray(value)
 
 
-def run_sam3(image: np.ndarray, prompt: str, checkpoint: str | None, device: str = "auto",
-             confidence: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-    """Masks (N, H, W) bool and scores (N,) of SAM 3 for ``prompt`` on ``image`` (H, W, C)."""
+def run_sam3(image: np.ndarray, options: Sam3Options) -> tuple[np.ndarray, np.ndarray]:
+    """Masks (N, H, W) bool and scores (N,) of SAM 3 for ``options.prompt`` on ``image`` (H, W, C)."""
+    prompt, checkpoint, device = options.prompt, options.checkpoint, options.device
     if not prompt:
         raise ConfigError("segmenter=sam3 needs segmenter.prompt='a short description of the object'")
     if not checkpoint:
@@ -58,7 +74,7 @@ def run_sam3(image: np.ndarray, prompt: str, checkpoint: str | None, device: str
     if device == "auto":
         device = "cuda" if torch.cuda.is_available() else "cpu"
     model = build(checkpoint_path=str(path), load_from_HF=False, device=device)
-    processor = Processor(model, confidence_threshold=float(confidence))
+    processor = Processor(model, confidence_threshold=options.confidence)
     pil = Image.fromarray(to_rgb8(image))
     with torch.no_grad():
         state = processor.set_image(pil)

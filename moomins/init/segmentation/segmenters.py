@@ -3,20 +3,24 @@
 The built-in segmenters (``gt``, ``files``, ``classical``, ``sam3``; the package docstring
 says what each does) are adapters from their module's masks to :func:`finish`, which makes the
 masks disjoint (:func:`make_disjoint`), drops empty ones and puts them into the scene. Each
-is registered in ``SEGMENTERS`` as ``f(scene, cfg) -> MultiInstanceScene``; :func:`segment`
-also returns the segmenter's report.
+is registered in ``SEGMENTERS`` as ``f(scene, cfg) -> MultiInstanceScene`` and turns ``cfg``
+into its options dataclass (:class:`GtOptions`, :class:`~.files.FilesOptions`,
+:class:`~.classical.ClassicalOptions`, :class:`~.sam3.Sam3Options`: the schemas of the
+``segmenter`` group); :func:`segment` also returns the segmenter's report.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
 
-from moomins.datamodules.readers.options import to_dict
+from moomins.datamodules.readers.options import to_dict, to_schema
 from moomins.errors import ConfigError, SceneError
 from moomins.init.segmentation.classical import ClassicalOptions, segment_classical
-from moomins.init.segmentation.files import read_mask_source
+from moomins.init.segmentation.files import FilesOptions, read_mask_source
+from moomins.init.segmentation.sam3 import Sam3Options, run_sam3
 from moomins.registry import SEGMENTERS
 from moomins.scene import MultiInstanceScene
 
@@ -78,7 +82,15 @@ def finish(scene: MultiInstanceScene, visible: np.ndarray, amodal: np.ndarray | 
 
 
 # ---------------------------------------------------------------------- the segmenters
+@dataclass
+class GtOptions:
+    """``segmenter=gt``: the masks the scene reader loaded; no key but the name."""
+
+    name: str = "gt"
+
+
 def _gt(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[MultiInstanceScene, dict[str, Any]]:
+    to_schema(cfg, GtOptions, "segmenter")  # refuses any other key
     if not scene.has_masks:
         raise ConfigError(f"segmenter=gt keeps the scene's masks, but {scene.source} has none; use "
                           "segmenter=classical, segmenter=files or segmenter=sam3")
@@ -86,19 +98,16 @@ def _gt(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[MultiInstanc
 
 
 def _files(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[MultiInstanceScene, dict[str, Any]]:
-    path = cfg.get("path")
-    if not path:
+    options = to_schema(cfg, FilesOptions, "segmenter")
+    if not options.path:
         raise ConfigError("segmenter=files needs segmenter.path=FOLDER|labels.png|masks.json")
-    image_id = cfg.get("image_id")
-    visible, ids, names = read_mask_source(path, scene.height, scene.width,
-                                           None if image_id is None else int(image_id))
+    visible, ids, names = read_mask_source(options.path, scene.height, scene.width, options.image_id)
     amodal = None
-    if cfg.get("amodal"):
-        amodal, amodal_ids, _ = read_mask_source(cfg["amodal"], scene.height, scene.width,
-                                                 None if image_id is None else int(image_id))
+    if options.amodal:
+        amodal, _, _ = read_mask_source(options.amodal, scene.height, scene.width, options.image_id)
         if len(amodal) != len(visible):
             raise SceneError(f"segmenter.amodal holds {len(amodal)} masks for {len(visible)} visible ones")
-    return finish(scene, visible, amodal, ids, names, {"name": "files", "path": str(path)})
+    return finish(scene, visible, amodal, ids, names, {"name": "files", "path": options.path})
 
 
 def _classical(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[MultiInstanceScene, dict[str, Any]]:
@@ -109,15 +118,12 @@ def _classical(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[Multi
 
 
 def _sam3(scene: MultiInstanceScene, cfg: Mapping[str, Any]) -> tuple[MultiInstanceScene, dict[str, Any]]:
-    from moomins.init.segmentation.sam3 import run_sam3
-
-    masks, scores = run_sam3(scene.image, str(cfg.get("prompt") or ""), cfg.get("checkpoint"),
-                             str(cfg.get("device", "auto")), float(cfg.get("confidence", 0.5)))
+    options = to_schema(cfg, Sam3Options, "segmenter")
+    masks, scores = run_sam3(scene.image, options)
     order = np.argsort(-scores, kind="stable")
     masks, scores = masks[order], scores[order]
-    min_area = int(cfg.get("min_pixels", 20))
-    small = masks.reshape(len(masks), -1).sum(axis=1) < min_area
-    report = {"name": "sam3", "prompt": cfg.get("prompt"), "detections": int(len(masks)),
+    small = masks.reshape(len(masks), -1).sum(axis=1) < options.min_pixels
+    report = {"name": "sam3", "prompt": options.prompt, "detections": int(len(masks)),
               "fragments": [{"area": int(m.sum())} for m in masks[small]]}
     masks, scores = masks[~small], scores[~small]
     return finish(scene, masks, None, np.arange(len(masks)), [f"sam3 {j}" for j in range(len(masks))],
@@ -130,7 +136,9 @@ _IMPLEMENTATIONS = {"gt": _gt, "files": _files, "classical": _classical, "sam3":
 def segment(scene: MultiInstanceScene, cfg: Mapping[str, Any] | Any) -> tuple[MultiInstanceScene, dict[str, Any]]:
     """Run the segmenter ``cfg.name`` on ``scene``: (scene with masks, report)."""
     cfg = to_dict(cfg, "segmenter")
-    name = str(cfg.get("name", "gt"))
+    name = cfg.get("name")
+    if not name:
+        raise ConfigError("segmenter.name is required (gt | files | classical | sam3 | a plug-in's name)")
     if name in _IMPLEMENTATIONS:
         return _IMPLEMENTATIONS[name](scene, cfg)
     segmenter = SEGMENTERS.get(name)  # a plug-in: its report is what it put into notes
@@ -140,7 +148,7 @@ def segment(scene: MultiInstanceScene, cfg: Mapping[str, Any] | Any) -> tuple[Mu
 
 def _register(name: str) -> None:
     def segmenter(scene: MultiInstanceScene, cfg: Mapping[str, Any] | Any) -> MultiInstanceScene:
-        return _IMPLEMENTATIONS[name](scene, to_dict(cfg, "segmenter"))[0]
+        return _IMPLEMENTATIONS[name](scene, cfg)[0]
 
     segmenter.__name__ = f"segment_{name}"
     segmenter.__doc__ = f"segmenter={name} (see moomins.init.segmentation)."

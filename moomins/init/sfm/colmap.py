@@ -7,7 +7,8 @@ coordinates and matches from :mod:`moomins.init.sfm.matching`; they are written 
 database, verified with COLMAP's two-view geometry (essential / fundamental / homography),
 and mapped with the incremental pipeline. Every model COLMAP returns is kept.
 
-Mapper options (:func:`mapper_options`), each changed from COLMAP's default for a reason:
+Mapper options (:func:`mapper_options`, the configurable ones in :class:`MapperSettings`), each
+changed from COLMAP's default for a reason:
 
 - ``ba_refine_focal_length``, ``ba_refine_extra_params``, ``abs_pose_refine_*`` = False: K is
   known; PINHOLE has no extra parameters anyway.
@@ -21,9 +22,10 @@ Mapper options (:func:`mapper_options`), each changed from COLMAP's default for 
   :class:`MapperSession` maps one database several times so that the caller can choose
   (``init=sfm`` keeps the first run that passes the visibility test of :mod:`.depth_flip`).
 
-``plain=True`` (``init=sfm_plain``, the paper's variant) keeps COLMAP's defaults except what a
-fixed calibrated camera requires (the focal length and extra parameters are not refined), the
-seed and the thread count; ``min_model_size`` is its config key (default 10, COLMAP's).
+:func:`fixed_camera_options` (``init=sfm_plain``, the paper's variant, and the base of
+:func:`mapper_options`) keeps COLMAP's defaults except what a fixed calibrated camera requires
+(the focal length and extra parameters are not refined), the seed, the thread count and
+``min_model_size``.
 """
 
 from __future__ import annotations
@@ -52,19 +54,20 @@ def import_pycolmap() -> Any:
 
 @dataclass
 class MapperSettings:
-    """The options of :func:`mapper_options` that the configs expose."""
+    """``init.mapper``: the options of :func:`mapper_options` that the configs expose (COLMAP's
+    defaults in parentheses; the module docstring says why each differs)."""
 
-    min_model_size: int = 3
-    init_min_num_inliers: int = 30
-    abs_pose_min_num_inliers: int = 12
-    min_num_matches: int = 8
-    init_min_tri_angle: float = 16.0
-    ignore_two_view_tracks: bool = False
-    plain: bool = False
+    min_model_size: int = 3  # (10)
+    init_min_num_inliers: int = 30  # (100)
+    abs_pose_min_num_inliers: int = 12  # (30)
+    min_num_matches: int = 8  # (15)
+    init_min_tri_angle: float = 16.0  # degrees (16)
+    ignore_two_view_tracks: bool = False  # (True)
 
 
-def mapper_options(settings: MapperSettings, seed: int) -> Any:
-    """IncrementalPipelineOptions (see the module docstring for every change)."""
+def fixed_camera_options(min_model_size: int, seed: int) -> Any:
+    """IncrementalPipelineOptions with COLMAP's defaults but for a fixed calibrated camera, every
+    model kept down to ``min_model_size`` instances, the run's seed and one thread."""
     pycolmap = import_pycolmap()
     options = pycolmap.IncrementalPipelineOptions()
     options.ba_refine_focal_length = False
@@ -74,17 +77,22 @@ def mapper_options(settings: MapperSettings, seed: int) -> Any:
     options.mapper.abs_pose_refine_extra_params = False
     options.extract_colors = False  # colours come from the photo (features), not image files
     options.multiple_models = True
-    options.min_model_size = int(settings.min_model_size)
+    options.min_model_size = int(min_model_size)
     options.random_seed = int(seed)
     options.num_threads = 1
     options.mapper.random_seed = int(seed)
     options.mapper.num_threads = 1
-    if not settings.plain:
-        options.min_num_matches = int(settings.min_num_matches)
-        options.mapper.init_min_num_inliers = int(settings.init_min_num_inliers)
-        options.mapper.abs_pose_min_num_inliers = int(settings.abs_pose_min_num_inliers)
-        options.mapper.init_min_tri_angle = float(settings.init_min_tri_angle)
-        options.triangulation.ignore_two_view_tracks = bool(settings.ignore_two_view_tracks)
+    return options
+
+
+def mapper_options(settings: MapperSettings, seed: int) -> Any:
+    """IncrementalPipelineOptions of ``init=sfm`` (see the module docstring for every change)."""
+    options = fixed_camera_options(settings.min_model_size, seed)
+    options.min_num_matches = int(settings.min_num_matches)
+    options.mapper.init_min_num_inliers = int(settings.init_min_num_inliers)
+    options.mapper.abs_pose_min_num_inliers = int(settings.abs_pose_min_num_inliers)
+    options.mapper.init_min_tri_angle = float(settings.init_min_tri_angle)
+    options.triangulation.ignore_two_view_tracks = bool(settings.ignore_two_view_tracks)
     return options
 
 

@@ -2,8 +2,8 @@
 
 J masked full images (the instance's pixels, black elsewhere) of one shared PINHOLE camera
 with the photo's K; COLMAP's SIFT, exhaustive matching with its geometric verification, and
-incremental mapping. Options changed from COLMAP's defaults (each a config key of
-conf/init/sfm_plain.yaml):
+incremental mapping. Options changed from COLMAP's defaults (the config keys:
+:class:`SfmPlainOptions`):
 
 - the camera is PINHOLE with fixed, known intrinsics (the photo is calibrated): focal length,
   principal point and extra parameters are not refined (``ba_refine_*`` and
@@ -22,21 +22,35 @@ from __future__ import annotations
 
 import tempfile
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 import cv2
 import numpy as np
 
+from moomins.datamodules.readers.options import to_schema
 from moomins.init.base import Initialisation
 from moomins.init.colour import to_rgb8
-from moomins.init.sfm.colmap import MapperSettings, import_pycolmap, mapper_options
-from moomins.init.sfm.config import check_scene, section
+from moomins.init.sfm.colmap import fixed_camera_options, import_pycolmap
+from moomins.init.sfm.config import SfmBaseOptions, check_scene
 from moomins.init.sfm.finish import finish_initialisation
 from moomins.init.sfm.reconstruction import COLMAP_OFFSET, SfMModel, from_reconstruction, instance_name
 from moomins.init.sfm.report import record_time
 from moomins.registry import INITIALISERS
 from moomins.scene import MultiInstanceScene
+
+
+@dataclass
+class SfmPlainOptions(SfmBaseOptions):
+    """``init=sfm_plain``: COLMAP's options, overridden where given."""
+
+    name: str = "sfm_plain"
+    sift: dict[str, Any] = field(default_factory=dict)  # SiftExtractionOptions, e.g. {peak_threshold: 0.002}
+    # IncrementalMapper / Triangulator / Pipeline options, e.g. the relaxed variant
+    # {init_min_num_inliers: 50, abs_pose_min_num_inliers: 15, ignore_two_view_tracks: false}
+    mapper: dict[str, Any] = field(default_factory=dict)
+    min_model_size: int = 10  # COLMAP's default
 
 
 def masked_images(image: np.ndarray, masks: np.ndarray, folder: Path) -> list[str]:
@@ -51,12 +65,11 @@ def masked_images(image: np.ndarray, masks: np.ndarray, folder: Path) -> list[st
     return names
 
 
-def run_plain(image: np.ndarray, K: np.ndarray, masks: np.ndarray, cfg: Mapping[str, Any],
-              seed: int, work_dir: str | None = None) -> tuple[list[SfMModel], dict[str, Any]]:
+def run_plain(image: np.ndarray, K: np.ndarray, masks: np.ndarray, options: SfmPlainOptions,
+              seed: int) -> tuple[list[SfMModel], dict[str, Any]]:
     """COLMAP's own pipeline on the masked images: every model (largest first) and counts."""
     pycolmap = import_pycolmap()
-    H, W = image.shape[:2]
-    with tempfile.TemporaryDirectory(prefix="moomins_sfm_plain_", dir=work_dir) as tmp:
+    with tempfile.TemporaryDirectory(prefix="moomins_sfm_plain_", dir=options.work_dir) as tmp:
         root = Path(tmp)
         images = root / "images"
         images.mkdir()
@@ -68,8 +81,7 @@ def run_plain(image: np.ndarray, K: np.ndarray, masks: np.ndarray, cfg: Mapping[
                                         (K[0, 0], K[1, 1], K[0, 2] + COLMAP_OFFSET, K[1, 2] + COLMAP_OFFSET))
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.num_threads = 1
-        sift = dict(cfg.get("sift") or {})
-        for key, value in sift.items():
+        for key, value in options.sift.items():
             setattr(extraction.sift, key, value)
         pycolmap.extract_features(str(database), str(images), image_names=names,
                                   camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
@@ -82,13 +94,12 @@ def run_plain(image: np.ndarray, K: np.ndarray, masks: np.ndarray, cfg: Mapping[
             verified_pairs = int(db.num_verified_image_pairs())
             inlier_matches = int(db.num_inlier_matches())
         (root / "sparse").mkdir()
-        settings = MapperSettings(plain=True, min_model_size=int(cfg.get("min_model_size", 10)))
-        options = mapper_options(settings, seed)
-        for key, value in dict(cfg.get("mapper") or {}).items():
-            target = options.mapper if hasattr(options.mapper, key) else (
-                options.triangulation if hasattr(options.triangulation, key) else options)
+        mapping = fixed_camera_options(options.min_model_size, seed)
+        for key, value in options.mapper.items():
+            target = mapping.mapper if hasattr(mapping.mapper, key) else (
+                mapping.triangulation if hasattr(mapping.triangulation, key) else mapping)
             setattr(target, key, value)
-        reconstructions = pycolmap.incremental_mapping(str(database), str(images), str(root / "sparse"), options)
+        reconstructions = pycolmap.incremental_mapping(str(database), str(images), str(root / "sparse"), mapping)
         lookup = {name: j for j, name in enumerate(names)}
         models = [from_reconstruction(r, lookup, f"colmap model {k}") for k, r in sorted(reconstructions.items())]
     models.sort(key=lambda m: (-len(m.R), -m.num_points))
@@ -98,17 +109,16 @@ def run_plain(image: np.ndarray, K: np.ndarray, masks: np.ndarray, cfg: Mapping[
 
 
 @INITIALISERS.register("sfm_plain")
-def sfm_plain_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any], seed: int = 0) -> Initialisation:
-    """The paper's plain COLMAP variant (module docstring)."""
+def sfm_plain_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any] | None,
+                             seed: int = 0) -> Initialisation:
+    """The paper's plain COLMAP variant (module docstring); ``cfg``: the keys of :class:`SfmPlainOptions`."""
+    options = to_schema(cfg, SfmPlainOptions, "init")
     check_scene(scene, "sfm_plain")
-    cfg = cfg if cfg is not None else {}
     report: dict[str, Any] = {"stages": {}}
     started = time.time()
-    plain_cfg = {"sift": section(cfg, "sift"), "mapper": section(cfg, "mapper"),
-                 "min_model_size": cfg.get("min_model_size", 10)}
-    models, stats = run_plain(scene.image, scene.K, scene.visible_masks, plain_cfg, seed, cfg.get("work_dir"))
+    models, stats = run_plain(scene.image, scene.K, scene.visible_masks, options, seed)
     record_time(report, "colmap", started)
     report.update(stats)
     report["models"] = [{"source": m.source, "instances": len(m.R), "points": m.num_points} for m in models]
     report["stages"]["colmap"] = len(models[0].R) if models else 0
-    return finish_initialisation(scene, models[0] if models else None, None, {}, cfg, report, "sfm_plain")
+    return finish_initialisation(scene, models[0] if models else None, None, {}, options, report)

@@ -1,36 +1,31 @@
-"""What both SfM initialisers read before they start: their config sections and the scene.
+"""What both SfM initialisers read before they start: their shared options and the scene.
 
-``init.features``, ``init.matching``, ``init.mapper``, ... are sections of the ``init`` group;
-each becomes a plain dict (:func:`section`) and, for the ones with an options dataclass, that
-dataclass with unknown keys rejected by name (:func:`options`). :func:`check_scene` says what
-to choose instead when the scene cannot be reconstructed (no masks, fewer than 3 instances).
+:class:`SfmBaseOptions` holds the keys of the ``init`` group that ``init=sfm``
+(:class:`~.initialiser.SfmOptions`) and ``init=sfm_plain`` (:class:`~.colmap_baseline.SfmPlainOptions`)
+share: what :func:`~.finish.finish_initialisation` needs (the geometry's minimum cloud, the
+metric-scale prior) and COLMAP's work folder. :func:`check_scene` says what to choose instead
+when the scene cannot be reconstructed (no masks, fewer than 3 instances).
 """
 
 from __future__ import annotations
 
-from dataclasses import fields
-from typing import Any, Mapping, TypeVar
+from dataclasses import dataclass, field
 
-from moomins.datamodules.readers.options import to_dict
+from omegaconf import MISSING
+
 from moomins.errors import ConfigError
+from moomins.init.sfm.metric_scale import MetricScaleOptions
 from moomins.scene import MultiInstanceScene
 
-OptionsT = TypeVar("OptionsT")
 
+@dataclass
+class SfmBaseOptions:
+    """The keys of ``init=sfm`` and ``init=sfm_plain`` alike."""
 
-def section(cfg: Mapping[str, Any] | None, key: str) -> dict[str, Any]:
-    """``cfg[key]`` as a plain dict; {} when the section is absent."""
-    return to_dict(cfg.get(key) if cfg is not None else None, f"init.{key}")
-
-
-def options(cls: type[OptionsT], values: Mapping[str, Any], where: str) -> OptionsT:
-    """The options dataclass ``cls`` from ``values``; an unknown key is a ConfigError naming
-    ``init.WHERE.KEY`` and the known keys."""
-    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
-    unknown = sorted(set(values) - known)
-    if unknown:
-        raise ConfigError(f"unknown option init.{where}.{unknown[0]}; known: {', '.join(sorted(known))}")
-    return cls(**values)
+    name: str = MISSING  # the initialiser's name (each subclass sets its own)
+    min_points: int = 50  # a cloud with fewer points: sphere geometry instead
+    metric_scale: MetricScaleOptions = field(default_factory=MetricScaleOptions)
+    work_dir: str | None = None  # temporary COLMAP files (None: the system's temp folder)
 
 
 def check_scene(scene: MultiInstanceScene, name: str) -> None:

@@ -36,6 +36,14 @@ import numpy as np
 from moomins.init.sfm.features import InstanceFeatures
 from moomins.init.sfm.reconstruction import SfMModel, bundle_adjust, reprojection_errors
 
+
+@dataclass
+class FlipOptions:
+    """``init.flip``: when visibility decides a model's flip."""
+
+    margin: float = 0.1  # |front fraction - 0.5| above this decides by visibility (else reprojection)
+
+
 def robust_centre(points: np.ndarray) -> np.ndarray:
     """The centre of the cloud: the midpoint of its 5-95 % extent per axis (a centroid
     would follow the densest face)."""
@@ -138,7 +146,7 @@ def _median_error(model: SfMModel, K: np.ndarray, features: list[InstanceFeature
 
 
 def resolve_model_flip(model: SfMModel, K: np.ndarray, width: int, height: int,
-                       features: list[InstanceFeatures], margin: float = 0.1,
+                       features: list[InstanceFeatures], margin: float,
                        iterations: int = 50) -> tuple[SfMModel, FlipDecision]:
     """The model or its mirror, whichever the evidence favours (module docstring).
 

@@ -39,32 +39,26 @@ from moomins.init.colour import to_lab
 
 @dataclass
 class SiftOptions:
-    """target_size: object size (px) after upsampling; max_upsample: bound on the factor;
-    contrast: SIFT contrastThreshold (OpenCV's default 0.04 is for sharp images; upsampled crops
-    are smooth); edge: edgeThreshold; layers: nOctaveLayers; erode_px: margin to the silhouette
-    in full-frame px; colour_radius: radius of the colour window in keypoint scales;
-    max_keypoints: per instance (strongest kept), 0 = all; context_object / context_radius /
-    context_grid: the colour-layout descriptor (half-width as a fraction of the object size,
-    or at least that many keypoint sizes; G x G cells); tilt, tilt_angles,
-    tilt_max_keypoints: simulated views stretched by ``tilt`` along ``tilt_angles`` directions
-    (tilt 1: none), with at most that many keypoints each; duplicate_px: keypoints of
-    different views closer than this (full-frame px) are one location."""
+    """``init.features``: SIFT on upsampled crops, simulated views and the colour descriptors."""
 
-    target_size: float = 150.0
-    max_upsample: float = 6.0
+    target_size: float = 150.0  # object size (px) after upsampling the crop
+    max_upsample: float = 6.0  # bound on the upsampling factor
+    # SIFT contrastThreshold (OpenCV's default 0.04 is for sharp images; upsampled crops are smooth)
     contrast: float = 0.015
-    edge: float = 10.0
-    layers: int = 3
-    erode_px: float = 1.5
-    colour_radius: float = 1.5
-    max_keypoints: int = 2000
-    tilt: float = 2.0
+    edge: float = 10.0  # SIFT edgeThreshold
+    layers: int = 3  # SIFT nOctaveLayers
+    erode_px: float = 1.5  # keypoints closer to the silhouette are dropped (full-frame px)
+    colour_radius: float = 1.5  # radius of the colour window, in keypoint scales
+    max_keypoints: int = 2000  # per instance (the strongest kept); 0: all
+    context_object: float = 0.2  # half-width of the colour-layout grid, fraction of the object size
+    context_radius: float = 0.0  # ... or at least this many keypoint sizes
+    context_grid: int = 4  # G x G cells
+    tilt: float = 2.0  # affine-simulated views stretched by this factor (1.0: none) ...
+    # ... along this many directions, so that faces inclined by ~60 deg match the same faces
+    # seen frontally in other instances
     tilt_angles: int = 4
-    tilt_max_keypoints: int = 250
-    duplicate_px: float = 1.0
-    context_object: float = 0.2
-    context_radius: float = 0.0
-    context_grid: int = 4
+    tilt_max_keypoints: int = 250  # at most this many keypoints per simulated view
+    duplicate_px: float = 1.0  # keypoints of different views this close are one location
 
 
 @dataclass

@@ -12,12 +12,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 from moomins.init.base import Initialisation
-from moomins.init.sfm.config import section
+from moomins.init.sfm.config import SfmBaseOptions
 from moomins.init.sfm.depth_flip import robust_centre
 from moomins.init.sfm.features import InstanceFeatures
 from moomins.init.sfm.metric_scale import metric_scale
@@ -99,7 +99,7 @@ def _geometry(scene: MultiInstanceScene, points: np.ndarray, colours: np.ndarray
 
 def finish_initialisation(scene: MultiInstanceScene, model: SfMModel | None,
                           features: list[InstanceFeatures] | None, matches: dict[tuple[int, int], np.ndarray],
-                          cfg: Mapping[str, Any], report: dict[str, Any], name: str) -> Initialisation:
+                          options: SfmBaseOptions, report: dict[str, Any]) -> Initialisation:
     """Recentre, guess the missing instances, scale, choose the geometry, fill the report.
 
     features None (``sfm_plain``: COLMAP extracted its own) means no matches to guess from."""
@@ -109,16 +109,16 @@ def finish_initialisation(scene: MultiInstanceScene, model: SfMModel | None,
     R_reg, t_reg = registered.R, registered.t
     R, t, status = _all_poses(scene, registered, features, matches)
 
-    factor, scale_report = metric_scale(section(cfg, "metric_scale"),
+    factor, scale_report = metric_scale(options.metric_scale,
                                         np.array([R_reg[j] for j in sorted(R_reg)]).reshape(-1, 3, 3),
                                         np.array([t_reg[j] for j in sorted(t_reg)]).reshape(-1, 3),
                                         registered.points, np.zeros(3))
     t = t * factor
     points = registered.points * factor
-    geometry = _geometry(scene, points, registered.colours, t, int(cfg.get("min_points", 50)))
+    geometry = _geometry(scene, points, registered.colours, t, options.min_points)
 
     report.update({
-        "name": name, "instances": J, "registered": len(R_reg),
+        "name": options.name, "instances": J, "registered": len(R_reg),
         "status": [{"mask_id": int(scene.instance_ids[j]), "how": status[j]} for j in range(J)],
         "flagged": [int(scene.instance_ids[j]) for j in range(J) if status[j].startswith("guess")],
         "points": int(len(points)), "geometry": geometry["geometry"], "scale": scale_report,

@@ -22,14 +22,16 @@ from __future__ import annotations
 
 import logging
 import time
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
 
+from moomins.datamodules.readers.options import to_schema
 from moomins.init.base import Initialisation
 from moomins.init.sfm.colmap import MapperSession, MapperSettings
-from moomins.init.sfm.config import check_scene, options, section
-from moomins.init.sfm.depth_flip import observed_front_fraction, resolve_model_flip, thickness
+from moomins.init.sfm.config import SfmBaseOptions, check_scene
+from moomins.init.sfm.depth_flip import FlipOptions, observed_front_fraction, resolve_model_flip, thickness
 from moomins.init.sfm.features import InstanceFeatures, SiftOptions, extract_features
 from moomins.init.sfm.finish import finish_initialisation
 from moomins.init.sfm.matching import MatchOptions, match_all
@@ -43,6 +45,21 @@ from moomins.scene import MultiInstanceScene
 log = logging.getLogger(__name__)
 
 Matches = dict[tuple[int, int], np.ndarray]
+
+
+@dataclass
+class SfmOptions(SfmBaseOptions):
+    """``init=sfm``: a section per step (the classes' comments document their keys)."""
+
+    name: str = "sfm"
+    features: SiftOptions = field(default_factory=SiftOptions)
+    matching: MatchOptions = field(default_factory=MatchOptions)
+    mapper: MapperSettings = field(default_factory=MapperSettings)
+    mapper_runs: int = 6  # mapping runs (seeds seed, seed+1, ...) until one passes ...
+    stop_quality: float = 0.95  # ... the visibility test: max(front, 1 - front) of its largest model
+    flip: FlipOptions = field(default_factory=FlipOptions)
+    pnp: PnPOptions = field(default_factory=PnPOptions)
+    merge: bool = True  # merge the other COLMAP models through shared instances
 
 
 def _features_and_matches(scene: MultiInstanceScene, sift: SiftOptions, match_options: MatchOptions,
@@ -92,16 +109,14 @@ def _best_mapping(session: MapperSession, settings: MapperSettings, seed: int, J
 
 
 def _map(scene: MultiInstanceScene, features: list[InstanceFeatures], matches: Matches,
-         settings: MapperSettings, cfg: Mapping[str, Any], seed: int,
-         report: dict[str, Any]) -> tuple[list[SfMModel], Matches]:
+         options: SfmOptions, seed: int, report: dict[str, Any]) -> tuple[list[SfMModel], Matches]:
     """Step 3: the models of the best mapping run (largest first) and the verified matches."""
     started = time.time()
     with MapperSession(scene.K, scene.width, scene.height, features, matches, seed,
-                       cfg.get("work_dir")) as session:
+                       options.work_dir) as session:
         verified = session.verified
-        models, report["mapper_runs"] = _best_mapping(session, settings, seed, scene.J,
-                                                      int(cfg.get("mapper_runs", 6)),
-                                                      float(cfg.get("stop_quality", 0.95)))
+        models, report["mapper_runs"] = _best_mapping(session, options.mapper, seed, scene.J,
+                                                      options.mapper_runs, options.stop_quality)
     record_time(report, "mapping", started)
     report["verified_pairs"] = len(verified)
     report["models"] = [{"source": m.source, "instances": len(m.R), "points": m.num_points} for m in models]
@@ -178,25 +193,20 @@ def _final_flip(reference: SfMModel, features: list[InstanceFeatures], K: np.nda
 
 
 @INITIALISERS.register("sfm")
-def sfm_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any], seed: int = 0) -> Initialisation:
-    """The robust zero-shot initialisation (module docstring)."""
+def sfm_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any] | None, seed: int = 0) -> Initialisation:
+    """The robust zero-shot initialisation (module docstring); ``cfg``: the keys of :class:`SfmOptions`."""
+    options = to_schema(cfg, SfmOptions, "init")
     check_scene(scene, "sfm")
-    cfg = cfg if cfg is not None else {}
-    sift = options(SiftOptions, section(cfg, "features"), "features")
-    match_options = options(MatchOptions, section(cfg, "matching"), "matching")
-    settings = options(MapperSettings, section(cfg, "mapper"), "mapper")
-    pnp_options = options(PnPOptions, section(cfg, "pnp"), "pnp")
-    margin = float(section(cfg, "flip").get("margin", 0.1))
+    margin, pnp_options = options.flip.margin, options.pnp
     report: dict[str, Any] = {"stages": {}}
     H, W, K = scene.height, scene.width, scene.K
 
-    features, matches = _features_and_matches(scene, sift, match_options, report)
-    models, verified = _map(scene, features, matches, settings, cfg, seed, report)
+    features, matches = _features_and_matches(scene, options.features, options.matching, report)
+    models, verified = _map(scene, features, matches, options, seed, report)
     if not models:
         log.warning("init=sfm: COLMAP found no model; every pose is a guess")
-        return finish_initialisation(scene, None, features, verified, cfg, report, "sfm")
+        return finish_initialisation(scene, None, features, verified, options, report)
     resolved = _resolve_flips(models, K, W, H, features, margin, report)
-    reference = _register_and_merge(resolved, features, K, W, H, pnp_options, bool(cfg.get("merge", True)),
-                                    seed, report)
+    reference = _register_and_merge(resolved, features, K, W, H, pnp_options, options.merge, seed, report)
     final = _final_flip(reference, features, K, W, H, margin, pnp_options.filter_error, report)
-    return finish_initialisation(scene, final, features, verified, cfg, report, "sfm")
+    return finish_initialisation(scene, final, features, verified, options, report)

@@ -31,17 +31,15 @@ from moomins.init.sfm.features import InstanceFeatures
 
 @dataclass
 class MatchOptions:
-    """ratio: Lowe's ratio; mutual: keep only mutual nearest neighbours; context_max: RMS
-    chroma difference (Lab units) of the context grids above which a match is rejected (None:
-    no gate); colour_max: the same for the mean colour at the keypoint (None: no gate);
-    min_matches: pairs with fewer matches are dropped; duplicate_px: keypoints of simulated
-    views closer than this (full-frame px) are the same location for the ratio test."""
+    """``init.matching``: the ratio test and the appearance gates of every pair of instances."""
 
-    ratio: float = 0.9
-    mutual: bool = True
+    ratio: float = 0.9  # Lowe's ratio
+    mutual: bool = True  # keep only mutual nearest neighbours
+    # RMS chroma difference (Lab units) of the context grids above which a match is rejected; None: off
     context_max: float | None = 10.0
-    colour_max: float | None = None
-    min_matches: int = 8
+    colour_max: float | None = None  # the same for the mean colour at the keypoint; None: off
+    min_matches: int = 8  # pairs with fewer matches are dropped
+    # keypoints of simulated views closer than this (full-frame px) are one location for the ratio test
     duplicate_px: float = 1.0
 
 

@@ -13,16 +13,26 @@ can be metric (mm):
   placed at its pose; the support plane n·p = h goes through the median of those, and h is
   scaled to the prior.
 
-Exactly one prior may be given; with none the poses stay in SfM units.
+Exactly one prior may be given (:class:`MetricScaleOptions`); with none the poses stay in SfM
+units and the evaluation aligns by Sim(3).
 """
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from moomins.errors import ConfigError
+
+
+@dataclass
+class MetricScaleOptions:
+    """``init.metric_scale``: one optional prior (mm); none: SfM units."""
+
+    object_diameter: float | None = None
+    plane_distance: float | None = None
 
 
 def cloud_diameter(points: np.ndarray, centre: np.ndarray) -> float:
@@ -48,12 +58,10 @@ def support_plane(R: np.ndarray, t: np.ndarray, points: np.ndarray) -> tuple[np.
     return n, float(np.median(lowest))
 
 
-def metric_scale(cfg: Mapping[str, Any] | None, R: np.ndarray, t: np.ndarray, points: np.ndarray,
+def metric_scale(options: MetricScaleOptions, R: np.ndarray, t: np.ndarray, points: np.ndarray,
                  centre: np.ndarray) -> tuple[float, dict[str, Any]]:
     """(factor from SfM units to mm, report). Factor 1.0 and units "sfm" without a prior."""
-    cfg = dict(cfg or {})
-    diameter = cfg.get("object_diameter")
-    distance = cfg.get("plane_distance")
+    diameter, distance = options.object_diameter, options.plane_distance
     if diameter is not None and distance is not None:
         raise ConfigError("give one of init.metric_scale.object_diameter and "
                           "init.metric_scale.plane_distance, not both")

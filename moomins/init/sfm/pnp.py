@@ -32,18 +32,15 @@ from moomins.init.sfm.reconstruction import (COLMAP_OFFSET, SfMModel, bundle_adj
 
 @dataclass
 class PnPOptions:
-    """ratio: Lowe's ratio between the nearest and the nearest OTHER point; context_max: the
-    appearance gate (see matching); max_error: RANSAC inlier threshold (px); min_inliers,
-    min_inlier_ratio: acceptance; max_rounds: registration / bundle-adjustment rounds;
-    filter_error: observations with a larger reprojection error (px) are dropped after BA."""
+    """``init.pnp``: registering instances by 2D-3D matches and PnP, and the bundle adjustments."""
 
-    ratio: float = 0.85
-    context_max: float | None = 10.0
-    max_error: float = 3.0
-    min_inliers: int = 15
-    min_inlier_ratio: float = 0.2
-    max_rounds: int = 4
-    filter_error: float = 3.0
+    ratio: float = 0.85  # Lowe's ratio between the nearest and the nearest OTHER point
+    context_max: float | None = 10.0  # the appearance gate (see matching); None: off
+    max_error: float = 3.0  # RANSAC inlier threshold (px)
+    min_inliers: int = 15  # acceptance: at least this many inliers ...
+    min_inlier_ratio: float = 0.2  # ... and this fraction of the matches
+    max_rounds: int = 4  # registration / bundle-adjustment rounds
+    filter_error: float = 3.0  # observations with a larger reprojection error (px) are dropped after BA
 
 
 @dataclass

@@ -7,7 +7,7 @@ import pytest
 
 from moomins.errors import ConfigError
 from moomins.geometry import rotation_angle_deg
-from moomins.init.priors.gt_noise import gt_noise_initialisation, silhouette_radius
+from moomins.init.priors.gt_noise import gt_noise_initialisation, perturb_poses, silhouette_radius
 from moomins.scene import MultiInstanceScene
 
 H, W, F = 120, 200, 250.0
@@ -57,3 +57,21 @@ def test_noise_is_exact_and_the_radius_options() -> None:
                                            "radius_scale": 0.5}).radius == 3.75
     with pytest.raises(ConfigError, match="init.radius"):
         gt_noise_initialisation(scene, {"rot_deg": 0.0, "trans": 0.0, "radius": "huge"})
+
+
+def test_the_defaults_are_the_schemas_and_the_composed_config_gives_the_same_poses() -> None:
+    """A plain dict, the composed ``init=gt_noise`` and the paper's 5 deg / 30 mm with a
+    silhouette sphere give the same arrays: the defaults have one home (GtNoiseOptions)."""
+    from tests.conftest import compose_config
+
+    scene = _disc_scene(10.0, [200.0, 220.0, 250.0, 240.0])
+    plain = gt_noise_initialisation(scene, {}, seed=4)
+    composed = gt_noise_initialisation(scene, compose_config(["init=gt_noise"]).init, seed=4)
+    R, t = perturb_poses(scene.gt_R, scene.gt_t, 5.0, 30.0, seed=4)
+    for init in (plain, composed):
+        assert np.array_equal(init.R, R) and np.array_equal(init.t, t)
+        assert init.radius == silhouette_radius(scene, t)
+    with pytest.raises(ConfigError, match=r"unknown keys \['init.rot'\].*'rot_deg'"):
+        gt_noise_initialisation(scene, {"rot": 5.0})
+    with pytest.raises(ConfigError, match="init.trans must be float, got 'far'"):
+        gt_noise_initialisation(scene, {"trans": "far"})

@@ -57,7 +57,7 @@ def test_sfm_report_counts_stages_models_and_flips(sfm_die) -> None:
 
 def test_a_metric_prior_makes_the_run_metric(die_scene) -> None:
     # Cheap settings: the scale, not the accuracy, is under test here.
-    cfg = init_config("sfm", **{"metric_scale.plane_distance": 600.0, "mapper_runs": 1})
+    cfg = init_config("sfm", "init.metric_scale.plane_distance=600.0", "init.mapper_runs=1")
     init = INITIALISERS.get("sfm")(die_scene, cfg, 0)
     assert init.units == "mm" and init.report["scale"]["prior"] == "plane_distance"
     registered = [s["how"] for s in init.report["status"]]
@@ -68,6 +68,12 @@ def test_a_metric_prior_makes_the_run_metric(die_scene) -> None:
 
 def test_bad_options_and_scenes_raise_config_errors(die_scene) -> None:
     with pytest.raises(ConfigError, match="init.matching.ratoi"):
-        INITIALISERS.get("sfm")(die_scene, init_config("sfm", **{"matching.ratoi": 0.8}), 0)
+        INITIALISERS.get("sfm")(die_scene, init_config("sfm", "+init.matching.ratoi=0.8"), 0)
+    with pytest.raises(ConfigError, match="init.matching.ratoi"):  # a plain dict: the same conversion
+        INITIALISERS.get("sfm")(die_scene, {"matching": {"ratoi": 0.8}}, 0)
+    with pytest.raises(ConfigError, match="init.mapper_runs must be int, got 'many'"):
+        INITIALISERS.get("sfm")(die_scene, {"mapper_runs": "many"}, 0)
+    with pytest.raises(ConfigError, match=r"unknown keys \['init.mapper_runs'\].*'min_model_size'"):
+        INITIALISERS.get("sfm_plain")(die_scene, {"mapper_runs": 1}, 0)
     with pytest.raises(ConfigError, match="at least 3 instances"):
         INITIALISERS.get("sfm")(die_scene.select([0, 1]), init_config("sfm"), 0)

@@ -98,8 +98,8 @@ class BackgroundModel:
     deviation of the residuals of the pixels it was fitted to.
     """
 
-    def __init__(self, lab: np.ndarray, seed_mask: np.ndarray, degree: int, iterations: int = 4,
-                 threshold: float = 6.0, sample: int = 60000) -> None:
+    def __init__(self, lab: np.ndarray, seed_mask: np.ndarray, degree: int, threshold: float,
+                 iterations: int = 4, sample: int = 60000) -> None:
         H, W, C = lab.shape
         self.shape = (H, W)
         self.degree = degree

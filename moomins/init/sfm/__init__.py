@@ -15,7 +15,9 @@ The initialisers (registry ``INITIALISERS``):
 
 Their parts:
 
-- :mod:`.config`: the ``init.*`` sections as options, and the scene's preconditions;
+- :mod:`.config`: the options both initialisers share, and the scene's preconditions (each
+  ``init.*`` section is the options class of the module that reads it: ``features`` →
+  :class:`~.features.SiftOptions`, ``matching``, ``mapper``, ``flip``, ``pnp``, ``metric_scale``);
 - :mod:`.features`: SIFT on upsampled instance crops, affine-simulated views, colour layouts;
 - :mod:`.matching`: pairwise matching gated by the colour layout before any geometry;
 - :mod:`.colmap`: the COLMAP database and incremental mapper, with the options it changes;

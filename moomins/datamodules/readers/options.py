@@ -1,4 +1,4 @@
-"""A config group's mapping → the dataclass that holds its keys and defaults, with messages naming ``GROUP.KEY``.
+"""A config group's mapping → the dataclass of its keys and defaults; errors name ``GROUP.KEY``.
 
 Each option of the groups ``data``, ``init`` and ``segmenter`` has one dataclass, next to the
 code that reads it (:class:`ReaderOptions` and its subclasses for the scene readers, the options
@@ -7,8 +7,10 @@ schemas. :func:`to_schema` is the one conversion from a composed node or a plain
 test's dict, ``load_scene({"reader": "bop", ...})``): unknown keys, values of the wrong type and
 missing required values raise :class:`~moomins.errors.ConfigError` naming the key. It lives here,
 below both the readers and the initialisers, because imports run downwards (configs → init →
-data). :func:`get_str`, :func:`get_int` and :func:`get_float` read single keys of a mapping that
-has no schema (a plug-in reader's); :func:`check_range` and :func:`check_not_empty` check a typed value.
+data); :mod:`moomins.configs.store` re-exports it for the other groups. :func:`get_str`,
+:func:`get_int` and :func:`get_float` read single keys of a mapping whose schema is not known
+(``load_scene``'s ``reader`` and, for a plug-in reader, ``downscale``); :func:`check_range` and
+:func:`check_not_empty` check a typed value.
 """
 
 from __future__ import annotations

@@ -99,7 +99,8 @@ def run_plain(image: np.ndarray, K: np.ndarray, masks: np.ndarray, options: SfmP
             target = mapping.mapper if hasattr(mapping.mapper, key) else (
                 mapping.triangulation if hasattr(mapping.triangulation, key) else mapping)
             setattr(target, key, value)
-        reconstructions = pycolmap.incremental_mapping(str(database), str(images), str(root / "sparse"), mapping)
+        reconstructions = pycolmap.incremental_mapping(str(database), str(images), str(root / "sparse"),
+                                                       mapping)
         lookup = {name: j for j, name in enumerate(names)}
         models = [from_reconstruction(r, lookup, f"colmap model {k}") for k, r in sorted(reconstructions.items())]
     models.sort(key=lambda m: (-len(m.R), -m.num_points))

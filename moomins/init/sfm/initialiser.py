@@ -193,7 +193,8 @@ def _final_flip(reference: SfMModel, features: list[InstanceFeatures], K: np.nda
 
 
 @INITIALISERS.register("sfm")
-def sfm_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any] | None, seed: int = 0) -> Initialisation:
+def sfm_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any] | None,
+                       seed: int = 0) -> Initialisation:
     """The robust zero-shot initialisation (module docstring); ``cfg``: the keys of :class:`SfmOptions`."""
     options = to_schema(cfg, SfmOptions, "init")
     check_scene(scene, "sfm")

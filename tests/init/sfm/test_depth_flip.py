@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from moomins.init.sfm.depth_flip import front_fraction, mirror_model, observed_front_fraction, resolve_model_flip
+from moomins.init.sfm.depth_flip import (FlipOptions, front_fraction, mirror_model, observed_front_fraction,
+                                         resolve_model_flip)
 from moomins.init.sfm.reconstruction import project
 from tests.init.sfm.world import H, K, W, make_world, relative_errors
 
@@ -25,7 +26,7 @@ def test_the_mirror_explains_the_images_but_sees_the_far_side() -> None:
 def test_resolve_model_flip_returns_the_true_side_from_either_start() -> None:
     model, features = make_world()
     for start in (model, mirror_model(model)):
-        chosen, decision = resolve_model_flip(start, K, W, H, features)
+        chosen, decision = resolve_model_flip(start, K, W, H, features, FlipOptions().margin)
         assert decision.evidence == "visibility"
         assert relative_errors(model, chosen).max() < 1e-6
         assert observed_front_fraction(chosen) > 0.9

@@ -14,15 +14,16 @@ import importlib
 import json
 import os
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 from moomins.errors import BackendUnavailableError, ConfigError, SceneError
 from moomins.registry import SCENE_READERS
 from moomins.scene import MultiInstanceScene
 
 from .bop import read_bop_scene
-from .options import get_float, get_int, get_str, to_dict
+from .options import ReaderOptions, check_not_empty, check_range, to_schema
 
 MARKER = "moomins_synthetic.json"  # written last: its presence means the cache entry is complete
 
@@ -39,33 +40,50 @@ def cache_key(obj: str, instances: int, width: int, height: int, seed: int, opti
     return f"{obj}_{instances}_{width}x{height}_s{seed}_{digest}"
 
 
+@dataclass
+class SyntheticOptions(ReaderOptions):
+    """``data=synthetic``: a scene made by moomins.synth, generated into a cache folder once and
+    reused (the schema of the config group and the reader's one home of defaults)."""
+
+    reader: str = "synthetic"
+    object: str = "die"  # die | metal | box
+    instances: int = 20
+    width: int = 320
+    height: int = 240
+    seed: int = 0
+    cache_dir: Optional[str] = None  # None: $MOOMINS_CACHE/synthetic, else ~/.cache/moomins/synthetic
+    image_id: int = 0  # the bop reader's image, object and visibility filter
+    obj_id: int = 1
+    visib_fract_min: float = 0.0
+    # extra generator options (spp, camera distance, tilt, lighting)
+    options: dict[str, Any] = field(default_factory=dict)
+    # a scene of the generator's named sets instead (e.g. die40/test/1; python -m moomins.synth.sets
+    # --list): its definition replaces object, instances, width, height, seed and options
+    set: Optional[str] = None
+
+
 @SCENE_READERS.register("synthetic")
 def read_synthetic(cfg: Mapping[str, Any]) -> MultiInstanceScene:
-    """Scene reader for ``object`` ("die"), ``instances`` (20), ``width`` (320), ``height`` (240),
-    ``seed`` (0), ``cache_dir`` (None: :func:`default_cache_dir`), ``options`` ({}: passed to
-    the generator) and the bop reader's ``image_id`` (0), ``obj_id`` (1), ``visib_fract_min`` (0.0).
-
-    ``set`` (None), e.g. ``die40/test/1``: a scene of ``moomins.synth.sets``, whose definition
-    then replaces object, instances, width, height, seed and options (options must stay empty)."""
-    cfg = to_dict(cfg)
-    options = cfg.get("options") or {}
-    if not isinstance(options, Mapping):
-        raise ConfigError(f"data.options must be a mapping of generator options, got {options!r}")
-    cache_dir = get_str(cfg, "cache_dir", None)
-    set_name = get_str(cfg, "set", None)
-    if set_name is not None:
-        if options:
-            raise ConfigError(f"data.set={set_name} defines the whole scene; leave data.options empty")
-        spec = _set_scene(set_name)
+    """Scene reader of :class:`SyntheticOptions` (``options`` must stay empty with ``set``)."""
+    opts = to_schema(cfg, SyntheticOptions, "data")
+    for key in ("instances", "width", "height"):
+        check_range(f"data.{key}", getattr(opts, key), 1)
+    check_range("data.image_id", opts.image_id, 0)
+    check_range("data.obj_id", opts.obj_id, 0)
+    check_range("data.visib_fract_min", opts.visib_fract_min, 0.0, 1.0)
+    check_not_empty("data.cache_dir", opts.cache_dir)
+    check_not_empty("data.set", opts.set)
+    if opts.set is not None:
+        if opts.options:
+            raise ConfigError(f"data.set={opts.set} defines the whole scene; leave data.options empty")
+        spec = _set_scene(opts.set)
     else:
-        spec = dict(obj=get_str(cfg, "object", "die"), instances=get_int(cfg, "instances", 20, minimum=1),
-                    width=get_int(cfg, "width", 320, minimum=1), height=get_int(cfg, "height", 240, minimum=1),
-                    seed=get_int(cfg, "seed", 0), options=dict(options))
+        spec = dict(obj=opts.object, instances=opts.instances, width=opts.width, height=opts.height,
+                    seed=opts.seed, options=dict(opts.options))
     scene_dir = ensure_synthetic_scene(
-        cache_dir=Path(cache_dir).expanduser() if cache_dir else default_cache_dir(), **spec)
-    return read_bop_scene(scene_dir, image_id=get_int(cfg, "image_id", 0, minimum=0),
-                          obj_id=get_int(cfg, "obj_id", 1, minimum=0),
-                          visib_fract_min=get_float(cfg, "visib_fract_min", 0.0, low=0.0, high=1.0))
+        cache_dir=Path(opts.cache_dir).expanduser() if opts.cache_dir else default_cache_dir(), **spec)
+    return read_bop_scene(scene_dir, image_id=opts.image_id, obj_id=opts.obj_id,
+                          visib_fract_min=opts.visib_fract_min)
 
 
 def ensure_synthetic_scene(obj: str, instances: int, width: int, height: int, seed: int,

@@ -2,8 +2,12 @@
 
 import os
 
-import pytest
-import torch
+# As the entry point does (moomins/train.py): OpenMP threads that spin while waiting steal the
+# cores other processes need; must be set before torch loads its OpenMP runtime.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 torch.set_num_threads(min(2, os.cpu_count() or 1))
 

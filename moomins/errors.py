@@ -6,6 +6,9 @@ option at fault and what to do) and exits with a non-zero code, without a traceb
 
 from __future__ import annotations
 
+import sys
+from typing import Callable
+
 
 class MoominsError(Exception):
     """Base class of every user-facing error. ``exit_code`` is what the command line returns."""
@@ -30,3 +33,17 @@ class UnknownNameError(ConfigError, KeyError):
 
 class BackendUnavailableError(MoominsError):
     """A backend exists but cannot run here (no CUDA, no compiler, package not installed)."""
+
+
+def run_command(body: Callable[[], int]) -> int:
+    """Run a command line's ``body`` and return its exit code; a :class:`MoominsError` becomes its
+    one ``error: ...`` line on stderr and its ``exit_code``, Ctrl-C the line ``interrupted`` and 130
+    (the shell's code for SIGINT). Every entry point of the package ends this way."""
+    try:
+        return body()
+    except MoominsError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return error.exit_code
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

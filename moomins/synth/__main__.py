@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 import time
 
-from moomins.errors import MoominsError
+from moomins.errors import run_command
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -18,7 +18,8 @@ def main(argv: list[str] | None = None) -> int:
         print(SynthOptions.__doc__)
         print("options:", ", ".join(f"{k}={v.default}" for k, v in SynthOptions.__dataclass_fields__.items()))
         return 0
-    try:
+
+    def generate() -> int:
         from moomins.synth.generate import generate_scene
         from moomins.synth.options import parse_args
 
@@ -28,12 +29,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {opts.object} scene with {opts.instances} instances ({opts.width}x{opts.height}) "
               f"to {out} in {time.perf_counter() - t0:.1f} s")
         return 0
-    except MoominsError as e:
-        print(f"moomins.synth: error: {e}", file=sys.stderr)
-        return e.exit_code
-    except KeyboardInterrupt:
-        print("moomins.synth: interrupted", file=sys.stderr)
-        return 130
+
+    return run_command(generate)
 
 
 if __name__ == "__main__":

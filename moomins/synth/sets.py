@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from moomins.errors import ConfigError, MoominsError
+from moomins.errors import ConfigError, run_command
 from moomins.synth.generate import FORMAT_VERSION, generate_scene
 from moomins.synth.options import make_options
 
@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     listing = "--list" in argv
     names = [a for a in argv if a != "--list" and "=" not in a]
     outs = [a.partition("=")[2] for a in argv if a.startswith("out=")]
-    try:
+    def run() -> int:
         others = [a for a in argv if "=" in a and not a.startswith("out=")]
         if len(names) != 1 or others or len(outs) > 1:
             raise ConfigError("usage: python -m moomins.synth.sets NAME out=DIR [--list]")
@@ -270,13 +270,8 @@ def main(argv: list[str] | None = None) -> int:
         if not outs:
             raise ConfigError("out=DIR is required to render (or pass --list)")
         return _render(items, Path(outs[0]))
-    except MoominsError as e:
-        print(f"moomins.synth.sets: error: {e}", file=sys.stderr)
-        return e.exit_code
-    except KeyboardInterrupt:
-        print("moomins.synth.sets: interrupted", file=sys.stderr)
-        return 130
 
+    return run_command(run)
 
 def _render(items: list[SetScene], root: Path) -> int:
     index = write_index(root)

@@ -153,3 +153,17 @@ def test_ablations_change_what_they_name() -> None:
     assert model_config(_composed("experiment", "demo")).coarse_to_fine.translation_only is True
 
 
+
+
+def test_model_paper_is_exactly_the_papers_schedule() -> None:
+    """model=paper pins the paper's values (it is not an alias of the default model)."""
+    paper = compose_config(["model=paper"]).model
+    assert (paper.mask_band_px, paper.coarse_to_fine.sigma_rel, paper.shape_start_fraction) == (0, 0.0, 0.0)
+    assert not paper.coarse_to_fine.translation_only and paper.surfels.albedo_init == "constant"
+    assert (paper.lr.pose_rotation, paper.lr.pose_rotation_final) == (1e-3, 1e-5)
+    assert (paper.lr.pose_translation, paper.lr.pose_translation_final) == (1e-3, 1e-5)
+    assert (paper.instance_dropout, paper.gaussian_dropout, paper.loss.lambda_ssim) == (0.6, 0.3, 0.2)
+    assert dict(paper.loss.weights) == {"photometric": 1.0, "mask": 1.0, "normal": 0.05, "distortion": 1000.0}
+    assert dict(paper.loss.start) == {"photometric": 0, "mask": 0, "normal": 7000, "distortion": 3000}
+    default = compose_config([]).model
+    assert OmegaConf.to_container(default) != OmegaConf.to_container(paper)

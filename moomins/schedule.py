@@ -37,6 +37,7 @@ from moomins.errors import ConfigError
 # The surfels' shape (held fixed before the shape start); albedo and roughness are not in it:
 # painting the object while its shape waits is the point of the delay.
 SHAPE_GROUPS = ("means", "quats", "log_scales", "opacity_logits")
+POSE_GROUPS = ("pose_rotation", "pose_translation")
 LOSS_TERMS = ("photometric", "mask", "normal", "distortion")
 
 
@@ -89,11 +90,14 @@ class Phase:
     blur_px: float  # coarse-to-fine blur of images and masks (0: none)
     translation_only: bool  # the coarse phase: only the translations move
     shape_frozen: bool  # the surfels' shape (SHAPE_GROUPS) does not move yet
+    poses_frozen: bool  # the instance poses (POSE_GROUPS) do not move yet
     diffuse_only: bool  # Spherical Voronoi's warm-up: no specular light
     losses: LossTerms
 
     def moves(self, group: str) -> bool:
         """Whether the parameter group named ``group`` is optimised in this step."""
+        if self.poses_frozen and group in POSE_GROUPS:
+            return False
         if self.translation_only:
             return group == "pose_translation"
         return not (self.shape_frozen and group in SHAPE_GROUPS)
@@ -168,6 +172,7 @@ class Schedule:
     blur_until_step: int
     translation_only: bool
     shape_start_step: int
+    pose_start_step: int
     diffuse_until_step: int
     loss_starts: dict[str, int]
     reinitialise_step: int
@@ -196,6 +201,7 @@ class Schedule:
             blur_until_step=blur_until,
             translation_only=bool(c2f.translation_only),
             shape_start_step=shape_start,
+            pose_start_step=int(round(float(model.pose_start_fraction) * max_steps)),
             diffuse_until_step=int(round(model.diffuse_warmup_steps * scale)),
             loss_starts={name: int(round(getattr(model.loss.start, name) * scale)) for name in LOSS_TERMS},
             # The coarse phase moved the instances: whatever was derived from the initial poses is
@@ -217,6 +223,7 @@ class Schedule:
             blur_px=coarse_to_fine_sigma(step, self.blur_start_px, self.blur_until_step),
             translation_only=self.translation_only and step < self.blur_until_step,
             shape_frozen=step < self.shape_start_step,
+            poses_frozen=step < self.pose_start_step,
             diffuse_only=step < self.diffuse_until_step,
             losses=LossTerms(**{name: step >= self.loss_starts[name] for name in LOSS_TERMS}),
         )
@@ -268,4 +275,4 @@ class Schedule:
 
 
 __all__ = ["Schedule", "Phase", "Events", "LossTerms", "DensitySteps", "scaled_density_steps", "removal_steps",
-           "coarse_to_fine_sigma", "exponential_lr", "schedule_scale", "SHAPE_GROUPS", "LOSS_TERMS"]
+           "coarse_to_fine_sigma", "exponential_lr", "schedule_scale", "SHAPE_GROUPS", "POSE_GROUPS", "LOSS_TERMS"]

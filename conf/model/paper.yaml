@@ -21,6 +21,7 @@ surfels:
 mask_band_px: 0
 normal_depth: median
 shape_start_fraction: 0.0
+pose_start_fraction: 0.0
 coarse_to_fine:
   sigma_rel: 0.0
   translation_only: false

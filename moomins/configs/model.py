@@ -121,6 +121,10 @@ class ModelConfig:
     # The surfels' shape (means, rotations, scales, opacities) is held fixed for this fraction of
     # the run while poses and albedo fit (0: the paper).
     shape_start_fraction: float = 0.0
+    # The instance poses are held at their initial values for this fraction of the run (0: the
+    # paper). Not a training schedule: the fixed-point study (+experiment=fixed_point) fits the
+    # object at GT poses first, then releases the poses to see where the loss holds them.
+    pose_start_fraction: float = 0.0
     mask_band_px: int = 1  # L_m ignores this many px on both sides of mask boundaries (0: the paper)
     coarse_to_fine: CoarseToFineConfig = field(default_factory=CoarseToFineConfig)
     diffuse_warmup_steps: int = 700  # Spherical Voronoi: diffuse only at first

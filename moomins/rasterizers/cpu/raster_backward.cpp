@@ -21,7 +21,7 @@ struct BwdArgs {
   const float* packed;
   const int64_t* tile_offsets;
   const int32_t* tile_list;
-  const int64_t* entry_base;
+  const int32_t* tile_entry;
   const float* background;
   const float* state_f;
   const int32_t* state_i;
@@ -113,17 +113,14 @@ void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch
   const int64_t begin = a.tile_offsets[tile], end = a.tile_offsets[tile + 1];
   // Entries behind every pixel's last contributor get zero partials.
   for (int64_t jj = begin + tile_last + 1; jj < end; ++jj) {
-    const int32_t s = a.tile_list[jj];
-    const int64_t e = entry_index(a.entry_base, record_box(a.packed + (int64_t)s * stride), s, tx, ty);
+    const int64_t e = a.tile_entry[jj];
     std::fill(a.partials + e * gstride, a.partials + (e + 1) * gstride, 0.0f);
   }
 
   for (int32_t j = tile_last; j >= 0; --j) {
     if (j >= PREFETCH_AHEAD) prefetch_record(a.packed + (int64_t)a.tile_list[begin + j - PREFETCH_AHEAD] * stride);
-    const int32_t s = a.tile_list[begin + j];
-    const float* MR_RESTRICT ps = a.packed + (int64_t)s * stride;
-    const Box box = record_box(ps);
-    float* out = a.partials + entry_index(a.entry_base, box, s, tx, ty) * gstride;
+    const float* MR_RESTRICT ps = a.packed + (int64_t)a.tile_list[begin + j] * stride;
+    float* out = a.partials + (int64_t)a.tile_entry[begin + j] * gstride;
     // The rows the forward pass kept for this entry, trimmed to rows with a pixel this far down
     // its list.
     int r_lo = a.entry_rows[2 * (begin + j)], r_hi = a.entry_rows[2 * (begin + j) + 1];
@@ -241,7 +238,7 @@ void composite_backward(Plan& plan, const OutputGrads& go, const InputGrads& gi)
   a.packed = plan.packed;
   a.tile_offsets = plan.tile_offsets.data();
   a.tile_list = plan.tile_list.data();
-  a.entry_base = plan.entry_base.data();
+  a.tile_entry = plan.tile_entry.data();
   a.background = plan.background.data();
   a.state_f = plan.state_f.data();
   a.state_i = plan.state_i.data();

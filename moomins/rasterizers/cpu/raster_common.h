@@ -51,7 +51,7 @@ enum : int {
   P_O = 14,     // opacity
   P_CUT = 15,   // rho cut 2 ln(255 o), widened a hair: a pre-test before the exact alpha test
   P_INVZC = 16, // 1 / T_w.z, the inverse centre depth (depth where the low-pass filter wins)
-  P_K = 17,     // the scale k of A, B, C
+  // 17: unused (the scale k is read from the plan by the projection backward only)
   P_N = 18,     // 3: camera-facing normal
   P_BOX = 21,   // 4: footprint box x0, y0, x1, y1 (exclusive), as floats (exact below 2^24)
   P_F = 25,     // D: features

@@ -66,8 +66,7 @@ int64_t forward_tile(const FwdArgs& a, int tile, float* scratch, int32_t* iscrat
   for (int64_t jj = begin; jj < end && alive > 0; ++jj) {
     const int32_t j = (int32_t)(jj - begin);
     if (jj + PREFETCH_AHEAD < end) prefetch_record(a.packed + (int64_t)a.tile_list[jj + PREFETCH_AHEAD] * stride);
-    const int32_t s = a.tile_list[jj];
-    const float* MR_RESTRICT ps = a.packed + (int64_t)s * stride;
+    const float* MR_RESTRICT ps = a.packed + (int64_t)a.tile_list[jj] * stride;
     const Box box = record_box(ps);
     const SurfConst sc = surf_const(ps);
     // The rows the footprint box reaches, trimmed to those the footprint may hit in this tile;

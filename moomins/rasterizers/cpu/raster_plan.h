@@ -52,17 +52,24 @@ struct Plan {
   // Compositing order and bins (n visible surfels, index s in compositing order).
   std::vector<int64_t> sel;             // n: original index of the s-th surfel
   std::vector<int64_t> rank;            // M: s of a visible surfel i (undefined for the others)
-  std::vector<float> packed_storage;    // backs `packed` (64-byte aligned inside it)
-  float* packed = nullptr;              // n x packed_stride(D)
   std::vector<int32_t> sboxes;          // n x 4: the boxes again, compact, for binning
+  // Records are stored by slot, not by s: grouped by the first tile of their box (row-major), in
+  // s order inside a group. A tile's list (s order) then reads its own group front to back and a
+  // few neighbours' groups sparsely, instead of one record at random per entry from all over the
+  // array (in s order, depth order, a tile's surfels are spread over every instance's records).
+  std::vector<int32_t> slot;            // n: where the s-th surfel's record is
+  std::vector<float> packed_storage;    // backs `packed` (64-byte aligned inside it)
+  float* packed = nullptr;              // n x packed_stride(D), by slot
   // Entries (one surfel in one tile) are numbered by original index, surfel-major: surfel i owns
   // [entry_offsets[i], entry_offsets[i+1]), one per tile of its box in row-major tile order.
   // The backward pass sums each surfel's partials in that fixed order (thread-count independent)
   // and, numbered by i, reads them sequentially alongside the other per-surfel arrays.
   std::vector<int64_t> entry_offsets;   // M + 1
-  std::vector<int64_t> entry_base;      // n: entry_offsets[sel[s]]
   std::vector<int64_t> tile_offsets;    // tiles + 1
-  std::vector<int32_t> tile_list;       // entries: s, per tile in compositing order
+  // Per tile in compositing order: the record's slot and the entry's index (int32: entries are
+  // far fewer than 2^31, whose partials alone would need ~190 GB).
+  std::vector<int32_t> tile_list;       // entries: slot
+  std::vector<int32_t> tile_entry;      // entries: entry index
 
   // Left by the forward pass.
   std::vector<float> background;  // D
@@ -108,11 +115,5 @@ struct InputGrads {
   float *means, *quats, *scales, *opacities, *features, *background, *means2d;
 };
 void composite_backward(Plan& plan, const OutputGrads& go, const InputGrads& gi);
-
-// Surfel s's entry for tile (tx, ty), box its footprint box.
-MR_INLINE int64_t entry_index(const int64_t* entry_base, const Box& box, int64_t s, int tx, int ty) {
-  const int tx0 = box.x0 / TILE, ty0 = box.y0 / TILE, tx1 = (box.x1 - 1) / TILE;
-  return entry_base[s] + (int64_t)(ty - ty0) * (tx1 - tx0 + 1) + (tx - tx0);
-}
 
 }  // namespace mr

@@ -46,20 +46,31 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
     }
     plan.entry_offsets[i + 1] = plan.entry_offsets[i] + count;
   }
-  plan.entry_base.resize(n);
   plan.sboxes.resize(4 * n);
+#pragma omp parallel for schedule(dynamic, 4096) num_threads(plan.nthreads)
+  for (int64_t i = 0; i < plan.M; ++i) {
+    if (!plan.visible[i]) continue;
+    for (int c = 0; c < 4; ++c) plan.sboxes[4 * plan.rank[i] + c] = plan.bboxes[4 * i + c];
+  }
+  // Slots: a stable counting sort of s by the first tile of its box (raster_plan.h).
+  const int tx_count = plan.f.tiles_x;
+  plan.slot.resize(n);
+  {
+    std::vector<int64_t> cursor((size_t)tiles + 1, 0);
+    for (int64_t s = 0; s < n; ++s) cursor[(plan.sboxes[4 * s + 1] / TILE) * tx_count + plan.sboxes[4 * s] / TILE + 1] += 1;
+    for (int t = 0; t < tiles; ++t) cursor[t + 1] += cursor[t];
+    for (int64_t s = 0; s < n; ++s)
+      plan.slot[s] = (int32_t)cursor[(plan.sboxes[4 * s + 1] / TILE) * tx_count + plan.sboxes[4 * s] / TILE]++;
+  }
 
-  // In index order, scattering to compositing order: the reads (a dozen arrays) stay
-  // sequential and only the packed record is written at a random place.
+  // In index order, scattering to slots: the reads (a dozen arrays) stay sequential and only the
+  // packed record is written at a random place.
 #pragma omp parallel for schedule(dynamic, 1024) num_threads(plan.nthreads)
   for (int64_t i = 0; i < plan.M; ++i) {
     if (!plan.visible[i]) continue;
-    const int64_t s = plan.rank[i];
-    plan.entry_base[s] = plan.entry_offsets[i];
     const float* tw = &plan.rt[9 * i + 6];
-    float* ps = &plan.packed[s * stride];
+    float* ps = &plan.packed[(int64_t)plan.slot[plan.rank[i]] * stride];
     for (int c = 0; c < 9; ++c) ps[P_A + c] = plan.planes[9 * i + c];
-    ps[P_K] = plan.kscale[i];
     for (int c = 0; c < 3; ++c) ps[P_TW + c] = tw[c];
     ps[P_CX] = plan.centers[2 * i];
     ps[P_CY] = plan.centers[2 * i + 1];
@@ -69,10 +80,7 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
     ps[P_INVZC] = 1.0f / tw[2];
     for (int c = 0; c < 3; ++c) ps[P_N + c] = plan.normals[3 * i + c];
     for (int d = 0; d < D; ++d) ps[P_F + d] = features[(int64_t)D * i + d];
-    for (int c = 0; c < 4; ++c) {
-      ps[P_BOX + c] = (float)plan.bboxes[4 * i + c];
-      plan.sboxes[4 * s + c] = plan.bboxes[4 * i + c];
-    }
+    for (int c = 0; c < 4; ++c) ps[P_BOX + c] = (float)plan.bboxes[4 * i + c];
   }
 
   // A stable counting sort of the entries by tile, so that each tile lists its surfels in
@@ -80,7 +88,6 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
   // entries of a tile go after those of chunks < c, so each list stays in s order (and the
   // result is the same for any thread count).
   const int chunks = kBinChunks;
-  const int tx_count = plan.f.tiles_x;
   std::vector<int64_t> counts((size_t)chunks * tiles, 0);  // [chunk][tile]
 #pragma omp parallel for schedule(dynamic, 1) num_threads(plan.nthreads)
   for (int c = 0; c < chunks; ++c) {
@@ -104,13 +111,20 @@ void pack_and_bin(Plan& plan, const float* opacities, const float* features) {
   }
   plan.tile_offsets[tiles] = running;
   plan.tile_list.resize(running);
+  plan.tile_entry.resize(running);
 #pragma omp parallel for schedule(dynamic, 1) num_threads(plan.nthreads)
   for (int c = 0; c < chunks; ++c) {
     int64_t* cursor = counts.data() + (size_t)c * tiles;
     for (int64_t s = n * c / chunks; s < n * (c + 1) / chunks; ++s) {
       const TileRange r = tile_range(&plan.sboxes[4 * s]);
+      const int32_t p = plan.slot[s];
+      int64_t e = plan.entry_offsets[plan.sel[s]];  // the box's tiles in row-major order
       for (int ty = r.ty0; ty <= r.ty1; ++ty)
-        for (int tx = r.tx0; tx <= r.tx1; ++tx) plan.tile_list[cursor[ty * tx_count + tx]++] = (int32_t)s;
+        for (int tx = r.tx0; tx <= r.tx1; ++tx, ++e) {
+          const int64_t k = cursor[ty * tx_count + tx]++;
+          plan.tile_list[k] = p;
+          plan.tile_entry[k] = (int32_t)e;
+        }
     }
   }
 }

@@ -37,8 +37,12 @@ HEADERS = ("raster_abi.h", "raster_common.h", "raster_plan.h")
 LIBRARY_NAME = "libmoomins_cpu_raster.so"
 
 # No -ffast-math: the kernels rely on IEEE comparisons (finite-math would drop them); the flags
-# below only let the compiler vectorise (no errno from libm, no trapping) and contract FMAs.
-_BASE = ["-O3", "-std=c++17", "-fPIC", "-shared", "-fno-math-errno", "-fno-trapping-math"]
+# below only let the compiler vectorise (no errno from libm, no trapping). -ffp-contract=off:
+# every expression rounds as written, so the one pair evaluation (raster_common.h) gives the same
+# bits in each loop that inlines it (forward and backward, narrow and full-width rows); with FMA
+# contraction GCC fused differently per loop, so a pair near the alpha cut could count in one
+# pass and not the other. It cost 0-8 % (interleaved, 2-core AVX2 EPYC).
+_BASE = ["-O3", "-std=c++17", "-fPIC", "-shared", "-fno-math-errno", "-fno-trapping-math", "-ffp-contract=off"]
 FLAG_SETS: tuple[tuple[str, ...], ...] = (
     (*_BASE, "-march=native", "-mprefer-vector-width=512", "-fopenmp"),
     (*_BASE, "-march=native", "-fopenmp"),

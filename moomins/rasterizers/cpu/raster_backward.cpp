@@ -36,6 +36,106 @@ enum : int {
   B_T, B_S, B_A, B_DEPTH, B_B1, B_B2, B_GAL, B_GDA, B_GMED, B_GDIST, B_GN0, B_GN1, B_GN2, B_GF
 };
 
+// One entry's rows [r_lo, r_hi), lanes [w0, w0 + WIDTH) of each, into acc (grad_stride(D) x
+// WIDTH per-lane sums, then summed over the lanes into out). Rows without a pixel whose last
+// contributor is at or behind j are skipped.
+template <int DT, int WIDTH>
+MR_INLINE void backward_entry(const float* MR_RESTRICT ps, const SurfConst& sc, int D_, float* scratch,
+                              const int32_t* iscratch, int32_t j, int x0, int y0, int r_lo, int r_hi, int w0,
+                              const int* row_last, float near_plane, float m_coef, float* MR_RESTRICT acc,
+                              float* MR_RESTRICT out) {
+  const int D = DT > 0 ? DT : D_;
+  const int gstride = grad_stride(D);
+  float* MR_RESTRICT T = scratch + B_T * TILE_PIX;
+  float* MR_RESTRICT S = scratch + B_S * TILE_PIX;
+  const float* MR_RESTRICT acc_a = scratch + B_A * TILE_PIX;
+  const float* MR_RESTRICT depth = scratch + B_DEPTH * TILE_PIX;
+  const float* MR_RESTRICT b1 = scratch + B_B1 * TILE_PIX;
+  const float* MR_RESTRICT gal = scratch + B_GAL * TILE_PIX;
+  const float* MR_RESTRICT gda = scratch + B_GDA * TILE_PIX;
+  const float* MR_RESTRICT gmed = scratch + B_GMED * TILE_PIX;
+  const float* MR_RESTRICT gdist = scratch + B_GDIST * TILE_PIX;
+  const float* MR_RESTRICT gn0 = scratch + B_GN0 * TILE_PIX;
+  const float* MR_RESTRICT gn1 = scratch + B_GN1 * TILE_PIX;
+  const float* MR_RESTRICT gn2 = scratch + B_GN2 * TILE_PIX;
+  const float* MR_RESTRICT gfeat = scratch + B_GF * TILE_PIX;
+  const float* MR_RESTRICT b2 = scratch + B_B2 * TILE_PIX;
+  const int32_t* MR_RESTRICT last = iscratch;
+  const int32_t* MR_RESTRICT medi = iscratch + TILE_PIX;
+  const float n0 = ps[P_N], n1 = ps[P_N + 1], n2 = ps[P_N + 2];
+  const float tw0 = sc.tw0, tw1 = sc.tw1;
+  const float* MR_RESTRICT fs = ps + P_F;
+  // dx as a lane offset from the tile's origin, as in the forward pass (the same bits).
+  const float fx0 = (float)x0 - sc.cx, fy0 = (float)y0 - sc.cy;
+  std::fill(acc, acc + gstride * WIDTH, 0.0f);
+  for (int r = r_lo; r < r_hi; ++r) {
+    if (row_last[r] < j) continue;
+    const float dy = fy0 + (float)r;
+    const int o = r * TILE + w0;
+#pragma omp simd
+    for (int l = 0; l < WIDTH; ++l) {
+      const int q = o + l;
+      const float dx = fx0 + (float)(w0 + l);
+      const Pair p = eval_pair(sc, dx, dy, near_plane);
+      const bool c = p.hit & (j <= last[q]);
+      const float inv_one_m = 1.0f / (1.0f - p.alpha);
+      const float Tk = T[q] * inv_one_m;
+      const float w = c ? p.alpha * Tk : 0.0f;
+      const float m = m_coef * (1.0f - near_plane * p.inv_z);
+      float g = gal[q] + n0 * gn0[q] + n1 * gn1[q] + n2 * gn2[q] + gda[q] * (p.z - depth[q]) +
+                gdist[q] * (m * m * acc_a[q] - 2.0f * m * b1[q] + b2[q]);
+      for (int d = 0; d < D; ++d) g += fs[d] * gfeat[d * TILE_PIX + q];
+      const float dalpha = Tk * g - S[q] * inv_one_m;
+      S[q] = c ? S[q] + g * w : S[q];
+      T[q] = c ? Tk : T[q];
+      // Distortion: dD/dm_k = 2 w_k (m_k A - B1); dm/dz = m_coef near / z^2.
+      const float dmdz = m_coef * near_plane * p.inv_z * p.inv_z;
+      float dz = w * gda[q] + gdist[q] * 2.0f * w * (m * acc_a[q] - b1[q]) * dmdz;
+      dz += (c & (medi[q] == j)) ? gmed[q] : 0.0f;
+      dz = c ? dz : 0.0f;
+      // alpha = min(0.99, o G): no gradient where the clamp holds.
+      const float da = (c & p.open) ? dalpha : 0.0f;
+      const float drho = -0.5f * da * p.alpha;  // d(o exp(-rho/2))/drho = -alpha/2
+      // 3D branch: rho = u^2 + v^2, z = u T_w.x + v T_w.y + T_w.z, (u, v) = (q_x, q_y) / q_z,
+      // q = dx A + dy B + C.
+      const float gu = p.use3 ? 2.0f * drho * p.u + dz * tw0 : 0.0f;
+      const float gv = p.use3 ? 2.0f * drho * p.v + dz * tw1 : 0.0f;
+      const float dqx = gu * p.inv_qz, dqy = gv * p.inv_qz;
+      const float dqz = -(gu * p.u + gv * p.v) * p.inv_qz;
+      // Low-pass branch: rho = 2 |(x, y) - c|^2, z = T_w.z.
+      const float drho2 = p.use3 ? 0.0f : drho;
+      float* MR_RESTRICT ac = acc + l;
+      ac[(G_A + 0) * WIDTH] += dx * dqx;
+      ac[(G_A + 1) * WIDTH] += dx * dqy;
+      ac[(G_A + 2) * WIDTH] += dx * dqz;
+      ac[(G_B + 0) * WIDTH] += dy * dqx;
+      ac[(G_B + 1) * WIDTH] += dy * dqy;
+      ac[(G_B + 2) * WIDTH] += dy * dqz;
+      ac[(G_C + 0) * WIDTH] += dqx;
+      ac[(G_C + 1) * WIDTH] += dqy;
+      ac[(G_C + 2) * WIDTH] += dqz;
+      ac[(G_TW + 0) * WIDTH] += p.use3 ? dz * p.u : 0.0f;
+      ac[(G_TW + 1) * WIDTH] += p.use3 ? dz * p.v : 0.0f;
+      ac[(G_TW + 2) * WIDTH] += dz;
+      ac[G_CX * WIDTH] += -2.0f * LOWPASS * drho2 * dx;
+      ac[G_CY * WIDTH] += -2.0f * LOWPASS * drho2 * dy;
+      ac[G_O * WIDTH] += da * p.gauss;
+      ac[(G_N + 0) * WIDTH] += w * gn0[q];
+      ac[(G_N + 1) * WIDTH] += w * gn1[q];
+      ac[(G_N + 2) * WIDTH] += w * gn2[q];
+      for (int d = 0; d < D; ++d) ac[(G_F + d) * WIDTH] += w * gfeat[d * TILE_PIX + q];
+    }
+  }
+  // Lane by lane in order, as the full-width loop would (its other lanes hold zeros): the same
+  // bits whichever window the entry used.
+  for (int k = 0; k < gstride; ++k) {
+    const float* MR_RESTRICT ak = acc + k * WIDTH;
+    float sum = 0.0f;
+    for (int l = 0; l < WIDTH; ++l) sum += ak[l];
+    out[k] = sum;
+  }
+}
+
 // Scratch of one tile: the planes above (B_GF + D of them); acc: grad_stride(D) x TILE per-lane
 // sums of the current entry (horizontally summed once per entry).
 template <int DT>
@@ -97,19 +197,6 @@ void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch
     tile_last = std::max(tile_last, row_last[r]);
   }
 
-  float* MR_RESTRICT T = plane[B_T];
-  float* MR_RESTRICT S = plane[B_S];
-  const float* MR_RESTRICT acc_a = plane[B_A];
-  const float* MR_RESTRICT depth = plane[B_DEPTH];
-  const float* MR_RESTRICT b1 = plane[B_B1];
-  const float* MR_RESTRICT b2 = plane[B_B2];
-  const float* MR_RESTRICT gal = plane[B_GAL];
-  const float* MR_RESTRICT gda = plane[B_GDA];
-  const float* MR_RESTRICT gmed = plane[B_GMED];
-  const float* MR_RESTRICT gdist = plane[B_GDIST];
-  const float* MR_RESTRICT gn0 = plane[B_GN0];
-  const float* MR_RESTRICT gn1 = plane[B_GN1];
-  const float* MR_RESTRICT gn2 = plane[B_GN2];
   const int64_t begin = a.tile_offsets[tile], end = a.tile_offsets[tile + 1];
   // Entries behind every pixel's last contributor get zero partials.
   for (int64_t jj = begin + tile_last + 1; jj < end; ++jj) {
@@ -131,75 +218,13 @@ void backward_tile(const BwdArgs& a, int tile, float* scratch, int32_t* iscratch
       continue;
     }
     const SurfConst sc = surf_const(ps);
-    const float n0 = ps[P_N], n1 = ps[P_N + 1], n2 = ps[P_N + 2];
-    const float tw0 = sc.tw0, tw1 = sc.tw1;
-    const float* MR_RESTRICT fs = ps + P_F;
-    const float fx0 = (float)x0 - sc.cx, fy0 = (float)y0 - sc.cy;
-    std::fill(acc, acc + gstride * TILE, 0.0f);
-    for (int r = r_lo; r < r_hi; ++r) {
-      if (row_last[r] < j) continue;
-      const float dy = fy0 + (float)r;
-      const int o = r * TILE;
-#pragma omp simd
-      for (int l = 0; l < TILE; ++l) {
-        const int q = o + l;
-        const float dx = fx0 + (float)l;
-        const Pair p = eval_pair(sc, dx, dy, near_plane);
-        const bool c = p.hit & (j <= last[q]);
-        const float inv_one_m = 1.0f / (1.0f - p.alpha);
-        const float Tk = T[q] * inv_one_m;
-        const float w = c ? p.alpha * Tk : 0.0f;
-        const float m = m_coef * (1.0f - near_plane * p.inv_z);
-        float g = gal[q] + n0 * gn0[q] + n1 * gn1[q] + n2 * gn2[q] + gda[q] * (p.z - depth[q]) +
-                  gdist[q] * (m * m * acc_a[q] - 2.0f * m * b1[q] + b2[q]);
-        for (int d = 0; d < D; ++d) g += fs[d] * gfeat[d * TILE_PIX + q];
-        const float dalpha = Tk * g - S[q] * inv_one_m;
-        S[q] = c ? S[q] + g * w : S[q];
-        T[q] = c ? Tk : T[q];
-        // Distortion: dD/dm_k = 2 w_k (m_k A - B1); dm/dz = m_coef near / z^2.
-        const float dmdz = m_coef * near_plane * p.inv_z * p.inv_z;
-        float dz = w * gda[q] + gdist[q] * 2.0f * w * (m * acc_a[q] - b1[q]) * dmdz;
-        dz += (c & (medi[q] == j)) ? gmed[q] : 0.0f;
-        dz = c ? dz : 0.0f;
-        // alpha = min(0.99, o G): no gradient where the clamp holds.
-        const float da = (c & p.open) ? dalpha : 0.0f;
-        const float drho = -0.5f * da * p.alpha;  // d(o exp(-rho/2))/drho = -alpha/2
-        // 3D branch: rho = u^2 + v^2, z = u T_w.x + v T_w.y + T_w.z, (u, v) = (q_x, q_y) / q_z,
-        // q = dx A + dy B + C.
-        const float gu = p.use3 ? 2.0f * drho * p.u + dz * tw0 : 0.0f;
-        const float gv = p.use3 ? 2.0f * drho * p.v + dz * tw1 : 0.0f;
-        const float dqx = gu * p.inv_qz, dqy = gv * p.inv_qz;
-        const float dqz = -(gu * p.u + gv * p.v) * p.inv_qz;
-        // Low-pass branch: rho = 2 |(x, y) - c|^2, z = T_w.z.
-        const float drho2 = p.use3 ? 0.0f : drho;
-        float* MR_RESTRICT ac = acc + l;
-        ac[(G_A + 0) * TILE] += dx * dqx;
-        ac[(G_A + 1) * TILE] += dx * dqy;
-        ac[(G_A + 2) * TILE] += dx * dqz;
-        ac[(G_B + 0) * TILE] += dy * dqx;
-        ac[(G_B + 1) * TILE] += dy * dqy;
-        ac[(G_B + 2) * TILE] += dy * dqz;
-        ac[(G_C + 0) * TILE] += dqx;
-        ac[(G_C + 1) * TILE] += dqy;
-        ac[(G_C + 2) * TILE] += dqz;
-        ac[(G_TW + 0) * TILE] += p.use3 ? dz * p.u : 0.0f;
-        ac[(G_TW + 1) * TILE] += p.use3 ? dz * p.v : 0.0f;
-        ac[(G_TW + 2) * TILE] += dz;
-        ac[G_CX * TILE] += -2.0f * LOWPASS * drho2 * dx;
-        ac[G_CY * TILE] += -2.0f * LOWPASS * drho2 * dy;
-        ac[G_O * TILE] += da * p.gauss;
-        ac[(G_N + 0) * TILE] += w * gn0[q];
-        ac[(G_N + 1) * TILE] += w * gn1[q];
-        ac[(G_N + 2) * TILE] += w * gn2[q];
-        for (int d = 0; d < D; ++d) ac[(G_F + d) * TILE] += w * gfeat[d * TILE_PIX + q];
-      }
-    }
-    for (int k = 0; k < gstride; ++k) {
-      const float* MR_RESTRICT ak = acc + k * TILE;
-      float sum = 0.0f;
-      for (int l = 0; l < TILE; ++l) sum += ak[l];
-      out[k] = sum;
-    }
+    const Window win = entry_window(record_box(ps), x0);
+    if (win.narrow)
+      backward_entry<DT, NARROW>(ps, sc, D, scratch, iscratch, j, x0, y0, r_lo, r_hi, win.w0, row_last,
+                                 near_plane, m_coef, acc, out);
+    else
+      backward_entry<DT, TILE>(ps, sc, D, scratch, iscratch, j, x0, y0, r_lo, r_hi, 0, row_last, near_plane,
+                               m_coef, acc, out);
   }
 }
 

@@ -5,6 +5,7 @@
 // the 16-pixel tile rows on x86-64 and aarch64 alike, and the library builds in seconds.
 #pragma once
 
+#include <algorithm>
 #include <cstdint>
 #include <cstring>
 #include <cmath>
@@ -168,10 +169,11 @@ MR_INLINE SurfConst surf_const(const float* MR_RESTRICT ps) {
   return sc;
 }
 
-// Whether any pixel of one tile row can reach rho <= cut, without a division or an exp: rho_2d <=
-// cut or (not grazing and q_xy^2 <= cut q_z^2). Used to trim an entry's rows from both ends; a
-// row where no pixel passes contributes nothing, and the cut is widened by 1e-3 so that rounding
-// never trims a hit.
+// Whether any of WIDTH pixels of one tile row, from x0 on, can reach rho <= cut, without a division
+// or an exp: rho_2d <= cut or (not grazing and q_xy^2 <= cut q_z^2). Used to trim an entry's rows
+// from both ends; a row where no pixel passes contributes nothing, and the cut is widened by 1e-3
+// so that rounding never trims a hit.
+template <int WIDTH>
 MR_INLINE bool row_may_hit(const SurfConst& sc, float x0, float y) {
   const float cut = sc.cut * 1.001f;
   const float dy = y - sc.cy;
@@ -179,7 +181,7 @@ MR_INLINE bool row_may_hit(const SurfConst& sc, float x0, float y) {
   const float dy2 = LOWPASS * dy * dy;
   int any = 0;
 #pragma omp simd reduction(| : any)
-  for (int l = 0; l < TILE; ++l) {
+  for (int l = 0; l < WIDTH; ++l) {
     const float dx = (x0 + (float)l) - sc.cx;
     const float qx = dx * sc.a0 + r0;
     const float qy = dx * sc.a1 + r1;
@@ -246,11 +248,30 @@ MR_INLINE Pair eval_pair(const SurfConst& sc, float dx, float dy, float near_pla
   return p;
 }
 
-// The rows [r_lo, r_hi) of a tile (origin x0, y0) that surfel sc may reach: the box rows trimmed
-// from both ends by row_may_hit. Empty when r_lo >= r_hi.
+// An entry visits the lanes [w0, w0 + WIDTH) of its rows: the whole tile row (WIDTH = TILE), or
+// NARROW lanes where the footprint box's columns in the tile fit in NARROW (most entries of small
+// surfels: a box is ~7 px wide). Lanes outside the box never contribute, so which lanes an entry
+// visits changes no result; forward and backward choose alike (entry_window).
+constexpr int NARROW = 8;
+
+struct Window {
+  int w0;
+  bool narrow;
+};
+
+MR_INLINE Window entry_window(const Box& box, int x0) {
+  const int c_lo = std::max(box.x0 - x0, 0), c_hi = std::min(box.x1 - x0, TILE);
+  if (c_hi - c_lo <= NARROW) return {std::min(c_lo, TILE - NARROW), true};
+  return {0, false};
+}
+
+// The rows [r_lo, r_hi) of a tile (origin x0, y0) that surfel sc may reach in the lanes
+// [x0 + w0, x0 + w0 + WIDTH): the box rows trimmed from both ends by row_may_hit. Empty when
+// r_lo >= r_hi.
+template <int WIDTH>
 MR_INLINE void trim_rows(const SurfConst& sc, int x0, int y0, int& r_lo, int& r_hi) {
-  while (r_lo < r_hi && !row_may_hit(sc, (float)x0, (float)(y0 + r_lo))) ++r_lo;
-  while (r_hi > r_lo && !row_may_hit(sc, (float)x0, (float)(y0 + r_hi - 1))) --r_hi;
+  while (r_lo < r_hi && !row_may_hit<WIDTH>(sc, (float)x0, (float)(y0 + r_lo))) ++r_lo;
+  while (r_hi > r_lo && !row_may_hit<WIDTH>(sc, (float)x0, (float)(y0 + r_hi - 1))) --r_hi;
 }
 
 }  // namespace mr

@@ -27,6 +27,82 @@ struct FwdArgs {
 // Scratch planes of one tile (structure of arrays: plane[pixel], pixel = row * TILE + lane).
 enum : int { F_T, F_DONE, F_A, F_N0, F_N1, F_N2, F_Z, F_MED, F_B1, F_B2, F_DIST, F_FEAT };
 
+// One entry's rows [r_lo, r_hi), lanes [w0, w0 + WIDTH) of each. Rows whose lanes have all
+// stopped are skipped (behind the opaque front of an object: about a quarter of the rows of small
+// surfels). Returns the live pairs evaluated; *stopped gets the pixels that stopped.
+template <int DT, int WIDTH>
+MR_INLINE int64_t composite_entry(const float* MR_RESTRICT ps, const SurfConst& sc, int D_, float* scratch,
+                                  int32_t* iscratch, int32_t j, int x0, int y0, int r_lo, int r_hi, int w0,
+                                  float near_plane, float m_coef, int* stopped) {
+  const int D = DT > 0 ? DT : D_;
+  float* MR_RESTRICT T = scratch + F_T * TILE_PIX;
+  float* MR_RESTRICT done = scratch + F_DONE * TILE_PIX;
+  float* MR_RESTRICT acc_a = scratch + F_A * TILE_PIX;
+  float* MR_RESTRICT acc_n0 = scratch + F_N0 * TILE_PIX;
+  float* MR_RESTRICT acc_n1 = scratch + F_N1 * TILE_PIX;
+  float* MR_RESTRICT acc_n2 = scratch + F_N2 * TILE_PIX;
+  float* MR_RESTRICT acc_z = scratch + F_Z * TILE_PIX;
+  float* MR_RESTRICT med = scratch + F_MED * TILE_PIX;
+  float* MR_RESTRICT b1 = scratch + F_B1 * TILE_PIX;
+  float* MR_RESTRICT b2 = scratch + F_B2 * TILE_PIX;
+  float* MR_RESTRICT dist = scratch + F_DIST * TILE_PIX;
+  float* MR_RESTRICT feat = scratch + F_FEAT * TILE_PIX;
+  int32_t* MR_RESTRICT last = iscratch;
+  int32_t* MR_RESTRICT medi = iscratch + TILE_PIX;
+  const float n0 = ps[P_N], n1 = ps[P_N + 1], n2 = ps[P_N + 2];
+  const float* MR_RESTRICT fs = ps + P_F;
+  // dx as a lane offset from the tile's origin, whatever the window: the same bits in every pass.
+  const float fx0 = (float)x0 - sc.cx, fy0 = (float)y0 - sc.cy;
+  int32_t stops[WIDTH] = {0}, evals[WIDTH] = {0};  // per lane, summed once per entry
+  for (int r = r_lo; r < r_hi; ++r) {
+    const int o = r * TILE + w0;
+    int live = 0;
+#pragma omp simd reduction(| : live)
+    for (int l = 0; l < WIDTH; ++l) live |= done[o + l] == 0.0f ? 1 : 0;
+    if (!live) continue;
+    const float dy = fy0 + (float)r;
+#pragma omp simd
+    for (int l = 0; l < WIDTH; ++l) {
+      const int q = o + l;
+      const Pair p = eval_pair(sc, fx0 + (float)(w0 + l), dy, near_plane);
+      const bool is_live = done[q] == 0.0f;
+      evals[l] += is_live ? 1 : 0;
+      const bool hit = is_live & p.hit;
+      const float Tp = T[q];
+      const float Tn = Tp * (1.0f - p.alpha);
+      const bool stop = hit & (Tn < T_STOP);
+      const bool take = hit & !stop;
+      stops[l] += stop ? 1 : 0;
+      done[q] = stop ? 1.0f : done[q];
+      const float w = take ? p.alpha * Tp : 0.0f;
+      const float m = take ? m_coef * (1.0f - near_plane * p.inv_z) : 0.0f;
+      const float z = take ? p.z : 0.0f;
+      // One-pass distortion (2DGS): w_k (m_k^2 A + B2 - 2 m_k B1) with the sums before k.
+      dist[q] += w * (m * m * acc_a[q] + b2[q] - 2.0f * m * b1[q]);
+      acc_a[q] += w;
+      b1[q] += w * m;
+      b2[q] += w * m * m;
+      const bool is_med = take & (Tp > MEDIAN_T);
+      med[q] = is_med ? z : med[q];
+      medi[q] = is_med ? j : medi[q];
+      last[q] = take ? j : last[q];
+      acc_n0[q] += w * n0;
+      acc_n1[q] += w * n1;
+      acc_n2[q] += w * n2;
+      acc_z[q] += w * z;
+      T[q] = take ? Tn : Tp;
+      for (int d = 0; d < D; ++d) feat[d * TILE_PIX + q] += w * fs[d];
+    }
+  }
+  int stop_sum = 0, eval_sum = 0;
+  for (int l = 0; l < WIDTH; ++l) {
+    stop_sum += stops[l];
+    eval_sum += evals[l];
+  }
+  *stopped = stop_sum;
+  return eval_sum;
+}
+
 template <int DT>
 int64_t forward_tile(const FwdArgs& a, int tile, float* scratch, int32_t* iscratch) {
   const Frame& f = a.f;
@@ -51,17 +127,6 @@ int64_t forward_tile(const FwdArgs& a, int tile, float* scratch, int32_t* iscrat
   int alive = ncols * nrows;
   int64_t pairs = 0;
 
-  float* MR_RESTRICT T = plane[F_T];
-  float* MR_RESTRICT done = plane[F_DONE];
-  float* MR_RESTRICT acc_a = plane[F_A];
-  float* MR_RESTRICT acc_n0 = plane[F_N0];
-  float* MR_RESTRICT acc_n1 = plane[F_N1];
-  float* MR_RESTRICT acc_n2 = plane[F_N2];
-  float* MR_RESTRICT acc_z = plane[F_Z];
-  float* MR_RESTRICT med = plane[F_MED];
-  float* MR_RESTRICT b1 = plane[F_B1];
-  float* MR_RESTRICT b2 = plane[F_B2];
-  float* MR_RESTRICT dist = plane[F_DIST];
   const int64_t begin = a.tile_offsets[tile], end = a.tile_offsets[tile + 1];
   for (int64_t jj = begin; jj < end && alive > 0; ++jj) {
     const int32_t j = (int32_t)(jj - begin);
@@ -69,60 +134,25 @@ int64_t forward_tile(const FwdArgs& a, int tile, float* scratch, int32_t* iscrat
     const float* MR_RESTRICT ps = a.packed + (int64_t)a.tile_list[jj] * stride;
     const Box box = record_box(ps);
     const SurfConst sc = surf_const(ps);
+    const Window win = entry_window(box, x0);
     // The rows the footprint box reaches, trimmed to those the footprint may hit in this tile;
     // kept for the backward pass, which visits the same entries.
     int r_lo = std::max(box.y0, y0) - y0, r_hi = std::min(box.y1, y0 + nrows) - y0;
-    trim_rows(sc, x0, y0, r_lo, r_hi);
+    if (win.narrow)
+      trim_rows<NARROW>(sc, x0 + win.w0, y0, r_lo, r_hi);
+    else
+      trim_rows<TILE>(sc, x0, y0, r_lo, r_hi);
     a.entry_rows[2 * jj] = (uint8_t)r_lo;
     a.entry_rows[2 * jj + 1] = (uint8_t)std::max(r_lo, r_hi);
     if (r_lo >= r_hi) continue;
-    const float n0 = ps[P_N], n1 = ps[P_N + 1], n2 = ps[P_N + 2];
-    const float* MR_RESTRICT fs = ps + P_F;
-    const float fx0 = (float)x0 - sc.cx, fy0 = (float)y0 - sc.cy;
-    int32_t stops[TILE] = {0}, evals[TILE] = {0};  // per lane, summed once per entry
-    for (int r = r_lo; r < r_hi; ++r) {
-      const float dy = fy0 + (float)r;
-      const int o = r * TILE;
-#pragma omp simd
-      for (int l = 0; l < TILE; ++l) {
-        const int q = o + l;
-        const Pair p = eval_pair(sc, fx0 + (float)l, dy, near_plane);
-        const bool live = done[q] == 0.0f;
-        evals[l] += live ? 1 : 0;
-        const bool hit = live & p.hit;
-        const float Tp = T[q];
-        const float Tn = Tp * (1.0f - p.alpha);
-        const bool stop = hit & (Tn < T_STOP);
-        const bool take = hit & !stop;
-        stops[l] += stop ? 1 : 0;
-        done[q] = stop ? 1.0f : done[q];
-        const float w = take ? p.alpha * Tp : 0.0f;
-        const float m = take ? m_coef * (1.0f - near_plane * p.inv_z) : 0.0f;
-        const float z = take ? p.z : 0.0f;
-        // One-pass distortion (2DGS): w_k (m_k^2 A + B2 - 2 m_k B1) with the sums before k.
-        dist[q] += w * (m * m * acc_a[q] + b2[q] - 2.0f * m * b1[q]);
-        acc_a[q] += w;
-        b1[q] += w * m;
-        b2[q] += w * m * m;
-        const bool is_med = take & (Tp > MEDIAN_T);
-        med[q] = is_med ? z : med[q];
-        medi[q] = is_med ? j : medi[q];
-        last[q] = take ? j : last[q];
-        acc_n0[q] += w * n0;
-        acc_n1[q] += w * n1;
-        acc_n2[q] += w * n2;
-        acc_z[q] += w * z;
-        T[q] = take ? Tn : Tp;
-        for (int d = 0; d < D; ++d) feat[d * TILE_PIX + q] += w * fs[d];
-      }
-    }
-    int stop_sum = 0, eval_sum = 0;
-    for (int l = 0; l < TILE; ++l) {
-      stop_sum += stops[l];
-      eval_sum += evals[l];
-    }
-    pairs += eval_sum;
-    alive -= stop_sum;
+    int stopped = 0;
+    if (win.narrow)
+      pairs += composite_entry<DT, NARROW>(ps, sc, D, scratch, iscratch, j, x0, y0, r_lo, r_hi, win.w0,
+                                           near_plane, m_coef, &stopped);
+    else
+      pairs += composite_entry<DT, TILE>(ps, sc, D, scratch, iscratch, j, x0, y0, r_lo, r_hi, 0, near_plane,
+                                         m_coef, &stopped);
+    alive -= stopped;
   }
 
   // Write back the tile.

@@ -20,7 +20,12 @@ MR_INLINE double log_positive(double x) {
   const int64_t mbits = (bits & 0xfffffffffffffLL) | 0x3ff0000000000000LL;  // m in [1, 2)
   double m;
   std::memcpy(&m, &mbits, sizeof(m));
-  double e = (double)(((bits >> 52) & 0x7ff) - 1023);
+  // The exponent field as a double without an int64 -> double conversion (AVX2 has none, and
+  // GCC then leaves the whole loop scalar): 2^52 + field, minus 2^52.
+  const int64_t ebits = ((bits >> 52) & 0x7ff) | 0x4330000000000000LL;
+  double e;
+  std::memcpy(&e, &ebits, sizeof(e));
+  e -= 4503599627370496.0 + 1023.0;
   const bool high = m > 1.4142135623730951;  // to [sqrt(1/2), sqrt(2)): |s| <= 0.172
   m = high ? 0.5 * m : m;
   e = high ? e + 1.0 : e;

@@ -16,7 +16,7 @@ enum MrStatus : int {
   MR_OK = 0,
   MR_NO_MEMORY = 1,      // an allocation failed
   MR_STRUCT_SIZE = 2,    // struct_size is not this library's sizeof of the struct
-  MR_BAD_ARGUMENT = 3,   // an id or a buffer size the call does not know
+  MR_BAD_ARGUMENT = 3,   // an id, a buffer size or a surfel count (2^31 or more) it does not take
 };
 
 // mr_plan_create: the inputs of one rasterisation (float32 unless noted, row-major).

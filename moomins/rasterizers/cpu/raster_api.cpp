@@ -62,6 +62,8 @@ int mr_plan_create(const MrPlanInputs* in, void** handle) {
   *handle = nullptr;
   if (in->struct_size != (int64_t)sizeof(MrPlanInputs)) return MR_STRUCT_SIZE;
   const int64_t M = in->M;
+  // Surfel indices, record slots and entry numbers are held in 32 bits (raster_plan.h).
+  if (M < 0 || M >= ((int64_t)1 << 31)) return MR_BAD_ARGUMENT;
   const int D = (int)in->D;
   Plan* plan = nullptr;
   try {

@@ -14,10 +14,12 @@
 #define MR_INLINE inline __attribute__((always_inline))
 #define MR_RESTRICT __restrict__
 #define MR_PREFETCH(p) __builtin_prefetch(p)
+#define MR_PREFETCH_W(p) __builtin_prefetch(p, 1)
 #else
 #define MR_INLINE inline
 #define MR_RESTRICT
 #define MR_PREFETCH(p) ((void)(p))
+#define MR_PREFETCH_W(p) ((void)(p))
 #endif
 
 namespace mr {

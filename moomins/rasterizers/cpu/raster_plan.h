@@ -51,13 +51,14 @@ struct Plan {
 
   // Compositing order and bins (n visible surfels, index s in compositing order).
   std::vector<int64_t> sel;             // n: original index of the s-th surfel
-  std::vector<int64_t> rank;            // M: s of a visible surfel i (undefined for the others)
-  std::vector<int32_t> sboxes;          // n x 4: the boxes again, compact, for binning
+  std::vector<int32_t> sboxes;          // n x 4: the boxes again, in s order, for binning
+  std::vector<int64_t> sentry;          // n: entry_offsets[sel[s]]
   // Records are stored by slot, not by s: grouped by the first tile of their box (row-major), in
   // s order inside a group. A tile's list (s order) then reads its own group front to back and a
   // few neighbours' groups sparsely, instead of one record at random per entry from all over the
   // array (in s order, depth order, a tile's surfels are spread over every instance's records).
   std::vector<int32_t> slot;            // n: where the s-th surfel's record is
+  std::vector<int32_t> slot_of;         // M: the same by original index (undefined if not visible)
   std::vector<float> packed_storage;    // backs `packed` (64-byte aligned inside it)
   float* packed = nullptr;              // n x packed_stride(D), by slot
   // Entries (one surfel in one tile) are numbered by original index, surfel-major: surfel i owns

@@ -5,11 +5,18 @@ grid of poses filling the image, features of width D.
     python benchmarks/cpu_step.py                       # the two target scenes, cpu only
     python benchmarks/cpu_step.py --backends cpu,torch  # with the torch backend in the same run
     python benchmarks/cpu_step.py --scenes 40x2000@320x240 --threads 1,2 --repeats 7
+    python benchmarks/cpu_step.py --base main           # ratio to main's cpu sources (default)
+    python benchmarks/cpu_step.py --base ''             # no base library
 
 Prints a Markdown table per scene and backend: median wall milliseconds of forward + backward
 (loss = sum of every output), the process CPU milliseconds per step (all threads; less distorted
 than wall time on a shared machine), and the pixel-surfel pairs the backend evaluated per frame.
-The load average is printed before and after. Never part of the test pass.
+For the cpu backend, ``--base REF`` also builds the cpu sources of the git revision REF into their
+own cache folder (``<cache>/cpu_rasterizer_base``; the build cache is keyed by a hash of sources
+and flags) and times them interleaved with the working tree's, step by step in the same process,
+so that load on a shared machine hits both alike: the table adds the base's median and the
+median of the per-step ratios (working tree / base; below 1 is faster). The machine and the load
+average are printed before and after. Never part of the test pass.
 """
 
 from __future__ import annotations
@@ -17,8 +24,15 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import contextlib
+import importlib.util
+import io
+import platform
 import statistics
+import subprocess
 import sys
+import tarfile
+import tempfile
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -30,9 +44,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from scenes import fibonacci_sphere  # noqa: E402
 
+import moomins.rasterizers.cpu.function as cpu_function  # noqa: E402
 from moomins.geometry import matrix_to_quaternion, quaternion_to_matrix  # noqa: E402
 from moomins.rasterizers import RasterInputs  # noqa: E402
+from moomins.rasterizers.cpu.build import cache_root  # noqa: E402
 from moomins.registry import RASTERIZERS  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+CPU_PACKAGE = "moomins/rasterizers/cpu"
 
 
 def multi_instance_scene(instances: int, surfels: int, width: int, height: int, channels: int = 3,
@@ -79,40 +98,108 @@ def multi_instance_scene(instances: int, surfels: int, width: int, height: int, 
                         near=0.05 * depth, far=100.0 * depth)
 
 
-def time_step(rasterize, scene: RasterInputs, repeats: int) -> tuple[float, float, int]:
-    """Median wall seconds and CPU seconds of forward + backward (loss = sum of every output), and
-    n_pairs. The first call (compilation, warm-up) is not timed."""
+def load_base_library(ref: str):
+    """The cpu library built from revision ``ref``'s sources (its own build.py, so its own source
+    and header lists), cached under ``<cache>/cpu_rasterizer_base``. The C ABI must match this
+    tree's ``abi.py`` (the library checks the structs' sizes)."""
+    commit = subprocess.run(["git", "rev-parse", "--verify", f"{ref}^{{commit}}"], cwd=REPO, check=True,
+                            capture_output=True, text=True).stdout.strip()
+    archive = subprocess.run(["git", "archive", "--format=tar", commit, CPU_PACKAGE], cwd=REPO, check=True,
+                             capture_output=True).stdout
+    with tempfile.TemporaryDirectory(prefix="moomins_base_cpu_") as tmp:
+        with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+            tar.extractall(tmp)
+        spec = importlib.util.spec_from_file_location("moomins_base_cpu_build", Path(tmp) / CPU_PACKAGE / "build.py")
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = module  # its dataclasses look their module up
+        spec.loader.exec_module(module)
+        return commit, module.load_library(cache_dir=cache_root() / "cpu_rasterizer_base")
+
+
+@contextlib.contextmanager
+def using_library(built):
+    """Plans created inside use ``built`` (their forward and backward follow the plan's library)."""
+    saved = cpu_function.load_library
+    cpu_function.load_library = lambda: built
+    try:
+        yield
+    finally:
+        cpu_function.load_library = saved
+
+
+def one_step(rasterize, scene: RasterInputs, leaves: dict) -> tuple[float, float, int]:
+    """Wall and CPU seconds of one forward + backward (loss = sum of every output), and n_pairs."""
+    for t in leaves.values():
+        t.grad = None
+    start, cpu_start = time.perf_counter(), time.process_time()
+    out = scene.render(rasterize)
+    loss = (out.features.sum() + out.alpha.sum() + out.normal.sum() + out.depth.sum()
+            + out.median_depth.sum() + out.distortion.sum())
+    loss.backward()
+    return time.perf_counter() - start, time.process_time() - cpu_start, out.meta.n_pairs
+
+
+def time_steps(rasterize, scene: RasterInputs, repeats: int, base=None) -> dict:
+    """Medians over ``repeats`` steps after one untimed warm-up (compilation, first allocations):
+    wall and CPU seconds, n_pairs, and with a ``base`` library the same for it, each repeat timing
+    both back to back (alternating which goes first), and the median per-repeat wall ratio."""
     leaves = {k: getattr(scene, k).clone().requires_grad_(True)
               for k in ("means", "quats", "scales", "opacities", "features")}
     scene = replace(scene, **leaves)
-    samples, cpu, pairs = [], [], 0
-    for _ in range(repeats + 1):
-        for t in leaves.values():
-            t.grad = None
-        start, cpu_start = time.perf_counter(), time.process_time()
-        out = scene.render(rasterize)
-        loss = (out.features.sum() + out.alpha.sum() + out.normal.sum() + out.depth.sum()
-                + out.median_depth.sum() + out.distortion.sum())
-        loss.backward()
-        samples.append(time.perf_counter() - start)
-        cpu.append(time.process_time() - cpu_start)
-        pairs = out.meta.n_pairs
-    return statistics.median(samples[1:]), statistics.median(cpu[1:]), pairs
+    runs = {"new": contextlib.nullcontext}
+    if base is not None:
+        runs["base"] = lambda: using_library(base)
+    samples = {name: [] for name in runs}
+    pairs = {}
+    for rep in range(repeats + 1):
+        order = list(runs) if rep % 2 == 0 else list(reversed(runs))
+        for name in order:
+            with runs[name]():
+                wall, cpu, pairs[name] = one_step(rasterize, scene, leaves)
+            if rep > 0:
+                samples[name].append((wall, cpu))
+    result = {}
+    for name, got in samples.items():
+        result[name] = (statistics.median(w for w, _ in got), statistics.median(c for _, c in got), pairs[name])
+    if base is not None:
+        result["ratio"] = statistics.median(n[0] / b[0] for n, b in zip(samples["new"], samples["base"]))
+        result["cpu_ratio"] = statistics.median(n[1] / b[1] for n, b in zip(samples["new"], samples["base"]))
+    return result
+
+
+def machine() -> str:
+    """CPU model, logical cores, and the widest SIMD the native build gets."""
+    info: dict[str, str] = {}
+    with contextlib.suppress(OSError), open("/proc/cpuinfo", encoding="utf-8") as handle:
+        for line in handle:
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
+    flags = info.get("flags", "").split()
+    simd = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+    return f"{info.get('model name', platform.machine())}, {os.cpu_count()} logical cores, {simd}"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--backends", default="cpu")
-    parser.add_argument("--scenes", default="40x2000@320x240,61x3000@640x480")
+    parser.add_argument("--scenes", default="20x2000@320x240,20x20000@320x240,40x2000@640x480,40x20000@640x480")
     parser.add_argument("--threads", default=str(min(2, os.cpu_count() or 1)))
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--channels", type=int, default=3)
-    parser.add_argument("--slow-scenes", default="40x2000@320x240",
+    parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--channels", type=int, default=4)
+    parser.add_argument("--base", default="main",
+                        help="git revision whose cpu sources the cpu backend is compared with ('' for none)")
+    parser.add_argument("--slow-scenes", default="20x2000@320x240",
                         help="scenes on which slow backends (torch) run; the others run only the rest")
     args = parser.parse_args()
-    print(f"load average at start: {os.getloadavg()[0]:.2f}")
-    print("| scene | backend | threads | pairs/frame | fwd+bwd ms (wall) | CPU ms/step |")
-    print("| --- | --- | --- | --- | --- | --- |")
+    base = None
+    if args.base:
+        commit, base = load_base_library(args.base)
+        print(f"base: {args.base} = {commit[:10]} -> {base.path}")
+    print(f"machine: {machine()}")
+    print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print("| scene | backend | threads | pairs/frame | fwd+bwd ms (wall) | CPU ms/step | base ms (wall) "
+          "| ratio vs base (wall) | ratio vs base (CPU) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for spec in args.scenes.split(","):
         counts, size = spec.split("@")
         J, N = map(int, counts.split("x"))
@@ -124,10 +211,15 @@ def main() -> None:
                 slow = name == "torch"
                 if slow and spec not in args.slow_scenes.split(","):
                     continue
-                seconds, cpu_seconds, pairs = time_step(RASTERIZERS.get(name), scene, 1 if slow else args.repeats)
-                print(f"| {J}x{N} @ {W}x{H} | {name} | {threads} | {pairs / 1e6:.1f} M | {seconds * 1e3:.1f} "
-                      f"| {cpu_seconds * 1e3:.1f} |", flush=True)
-    print(f"load average at end: {os.getloadavg()[0]:.2f}")
+                got = time_steps(RASTERIZERS.get(name), scene, 1 if slow else args.repeats,
+                                 base if name == "cpu" else None)
+                seconds, cpu_seconds, pairs = got["new"]
+                extra = "| | |"
+                if "base" in got:
+                    extra = f"| {got['base'][0] * 1e3:.1f} | {got['ratio']:.3f} | {got['cpu_ratio']:.3f} |"
+                print(f"| {J}x{N} @ {W}x{H} | {name} | {threads} | {pairs / 1e6:.2f} M | {seconds * 1e3:.1f} "
+                      f"| {cpu_seconds * 1e3:.1f} {extra}", flush=True)
+    print(f"load average at end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":

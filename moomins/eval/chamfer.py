@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from moomins.eval.icp import TriangleSurface, icp_similarity
+from moomins.eval.icp import TriangleSurface, distances_to_mesh, icp_similarity
 
 MeshLike = trimesh.Trimesh | tuple[np.ndarray, np.ndarray]
 Sim3 = tuple[float, np.ndarray, np.ndarray]
@@ -133,7 +133,7 @@ def chamfer_distance(
         iterations, rms, converged = res.iterations, res.rms, res.converged
     Ve_gt = s * Ve @ R.T + t  # the reconstruction in the GT object frame
     est_to_gt = float(gt_surface.closest(Ve_gt[used_e])[0].mean())
-    gt_to_est = float(TriangleSurface(Ve_gt, Fe).closest(Vg[np.unique(Fg)])[0].mean())
+    gt_to_est = float(distances_to_mesh(Vg[np.unique(Fg)], Ve_gt, Fe).mean())
     return ChamferResult(
         d_c=0.5 * (est_to_gt + gt_to_est),
         est_to_gt=est_to_gt,

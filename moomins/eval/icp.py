@@ -1,11 +1,8 @@
-"""Exact closest points on a triangle mesh, and similarity ICP against it (numpy / scipy).
+"""Exact closest points on a triangle mesh, and similarity ICP against it (numpy / scipy / libigl).
 
 ``TriangleSurface`` answers "closest point of the surface" exactly to the triangle (not to
-sampled points): a KD-tree over triangle centroids proposes the k nearest triangles, their
-exact point–triangle distances give an upper bound d, and the search widens (k doubles)
-until the k-th centroid is farther than d + r, r the largest centroid-to-vertex radius, so
-that no unseen triangle can be closer. Triangles are grouped by radius into power-of-two
-buckets (one tree each) so that a few huge triangles do not widen the search for all others.
+sampled points), in float64, with libigl's AABB tree; ``distances_to_mesh`` answers it for a
+few points on a large mesh without a tree over all of it.
 
 ``icp_similarity`` registers points to such a surface with a similarity (scale included:
 SfM reconstructions have an arbitrary scale), point-to-plane, trimming the worst fraction of
@@ -16,145 +13,67 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import igl
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
+from threadpoolctl import threadpool_limits
 
 from moomins.geometry import axis_angle_to_matrix
 
-_MAX_PAIRS = 1 << 17  # point–triangle pairs per vectorised batch (~60 MB of temporaries)
-
-
-def closest_points_on_triangles(
-    p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Closest point of triangle (a, b, c) to p, pairwise: all (M,3) → (squared distance (M,), point (M,3)).
-
-    The closest point is the orthogonal projection when it falls inside the triangle, else
-    the closest point of one of the three edges; degenerate triangles (zero area, or a point)
-    fall back to their edges, which is exact for them too.
-    """
-    e0, e1, w = b - a, c - a, p - a
-    d00 = np.einsum("ij,ij->i", e0, e0)
-    d01 = np.einsum("ij,ij->i", e0, e1)
-    d11 = np.einsum("ij,ij->i", e1, e1)
-    d20 = np.einsum("ij,ij->i", w, e0)
-    d21 = np.einsum("ij,ij->i", w, e1)
-    den = d00 * d11 - d01 * d01
-    ok = den > 1e-12 * d00 * d11
-    den_safe = np.where(ok, den, 1.0)
-    v = (d11 * d20 - d01 * d21) / den_safe
-    u2 = (d00 * d21 - d01 * d20) / den_safe
-    inside = ok & (v >= 0) & (u2 >= 0) & (v + u2 <= 1)
-    best_q = a + v[:, None] * e0 + u2[:, None] * e1
-    best_d2 = np.where(inside, np.einsum("ij,ij->i", p - best_q, p - best_q), np.inf)
-    for s0, s1 in ((a, b), (b, c), (c, a)):
-        e = s1 - s0
-        ee = np.einsum("ij,ij->i", e, e)
-        t = np.clip(np.einsum("ij,ij->i", p - s0, e) / np.maximum(ee, 1e-300), 0.0, 1.0)
-        q = s0 + t[:, None] * e
-        d2 = np.einsum("ij,ij->i", p - q, p - q)
-        better = d2 < best_d2
-        best_d2 = np.where(better, d2, best_d2)
-        best_q = np.where(better[:, None], q, best_q)
-    return best_d2, best_q
-
-
 class TriangleSurface:
-    """A triangle mesh prepared for exact closest-point queries.
+    """A triangle mesh prepared for exact closest-point queries: libigl's AABB tree, float64.
 
     vertices (V,3) float, faces (F,3) int. Build once, query many times (ICP iterations).
+    Replaced a KD-tree over triangle centroids whose search widened until no unseen triangle
+    could be closer: exact too, but for points far from a mesh of a few large triangles it
+    degenerated to all pairs (more than 12 minutes for one Chamfer of a bushing pile; the tree
+    answers 20k such points in ~0.04 s, see benchmarks/mesh_eval.py).
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, k0: int = 8) -> None:
-        self.vertices = np.asarray(vertices, dtype=np.float64)
-        self.faces = np.asarray(faces, dtype=np.int64)
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray) -> None:
+        self.vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int64)
         if self.faces.ndim != 2 or self.faces.shape[1] != 3 or len(self.faces) == 0:
             raise ValueError(f"a surface needs faces of shape (F,3), F > 0, got {self.faces.shape}")
-        self.k0 = k0
-        tri = self.vertices[self.faces]  # (F,3,3)
-        self.triangles = tri
+        tri = self.vertices[self.faces]
         n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         norm = np.linalg.norm(n, axis=1, keepdims=True)
         self.areas = norm[:, 0] / 2
         self.normals = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-        centroids = tri.mean(axis=1)
-        radius = np.linalg.norm(tri - centroids[:, None], axis=2).max(axis=1)
-        self.centroids, self.radii = centroids, radius
-        r_ref = float(np.median(radius)) or float(radius.max()) or 1.0
-        level = np.ceil(np.log2(np.maximum(radius, r_ref) / r_ref)).astype(np.int64)
-        self._buckets = []  # (tree, face ids, max radius), the most populated first
-        for lv in sorted(np.unique(level), key=lambda x: -(level == x).sum()):
-            ids = np.flatnonzero(level == lv)
-            self._buckets.append((cKDTree(centroids[ids]), ids, float(radius[ids].max())))
+        self._tree = igl.AABB()
+        self._tree.init(self.vertices, self.faces)
 
-    def closest(
-        self, points: np.ndarray, hint: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Exact closest surface points: points (N,3) → distance (N,), point (N,3), face id (N,).
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Exact closest surface points: points (N,3) → distance (N,), point (N,3), face id (N,)."""
+        q = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+        d2, face, point = self._tree.squared_distance(self.vertices, self.faces, q)
+        return np.sqrt(d2), point, face
 
-        hint (N,) face ids, e.g. the previous ICP iteration's answer: their exact distances
-        seed the search bound (the result does not depend on it, only the time).
-        """
-        q = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        N = len(q)
-        best_d2 = np.full(N, np.inf)
-        best_p = np.zeros((N, 3))
-        best_f = np.full(N, -1, dtype=np.int64)
-        if hint is not None:
-            best_f[:] = hint
-            tri = self.triangles[best_f]
-            best_d2, best_p = closest_points_on_triangles(q, tri[:, 0], tri[:, 1], tri[:, 2])
-        for tree, ids, rmax in self._buckets:
-            nb = len(ids)
-            active = np.arange(N)
-            k = min(self.k0, nb)
-            while active.size:
-                still = []
-                for chunk in np.array_split(active, active.size * k // _MAX_PAIRS + 1):
-                    dd, ii = tree.query(q[chunk], k=k)
-                    dd, ii = dd.reshape(len(chunk), k), ii.reshape(len(chunk), k)
-                    self._update(q, chunk, ids[ii], best_d2, best_p, best_f)
-                    # Unseen triangles have centroids ≥ dd[:, -1] away, so points ≥ dd[:, -1] − rmax.
-                    if k < nb:
-                        still.append(chunk[dd[:, -1] - rmax < np.sqrt(best_d2[chunk])])
-                active = np.concatenate(still) if still else np.zeros(0, dtype=np.int64)
-                k = min(2 * k, nb)
-        return np.sqrt(best_d2), best_p, best_f
 
-    def _update(
-        self, q: np.ndarray, chunk: np.ndarray, f: np.ndarray,
-        best_d2: np.ndarray, best_p: np.ndarray, best_f: np.ndarray,
-    ) -> None:
-        """Exact distances from q[chunk] to their candidate faces f (n,k), kept where closer.
+def distances_to_mesh(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Exact unsigned distances (P,) of a few points (P,3) to a large mesh, without a tree over
+    all of it.
 
-        A cheap lower bound first: the plane distance h and the in-plane distance to the
-        centroid minus the triangle's radius, sqrt(h² + max(0, lateral − r)²). Only pairs whose
-        bound beats the best so far get the exact (costlier) point–triangle computation; for
-        points far from a finely tessellated surface this skips nearly all candidates.
-        """
-        diff = q[chunk][:, None, :] - self.centroids[f]  # (n,k,3)
-        h = np.einsum("nkj,nkj->nk", diff, self.normals[f])
-        d2c = np.einsum("nkj,nkj->nk", diff, diff)
-        lat = np.sqrt(np.maximum(d2c - h * h, 0.0))
-        lb2 = h * h + np.maximum(lat - self.radii[f], 0.0) ** 2
-        rows, cols = np.nonzero(lb2 < best_d2[chunk][:, None])
-        if rows.size == 0:
-            return
-        faces = f[rows, cols]
-        tri = self.triangles[faces]
-        d2, cp = closest_points_on_triangles(q[chunk[rows]], tri[:, 0], tri[:, 1], tri[:, 2])
-        full = np.full(f.shape, np.inf)
-        full[rows, cols] = d2
-        j = full.argmin(axis=1)
-        cand = full[np.arange(len(chunk)), j]
-        better = cand < best_d2[chunk]
-        pair = np.full(f.shape, -1, dtype=np.int64)
-        pair[rows, cols] = np.arange(len(rows))
-        sel, pair_sel = chunk[better], pair[better, j[better]]
-        best_d2[sel] = cand[better]
-        best_p[sel] = cp[pair_sel]
-        best_f[sel] = faces[pair_sel]
+    The nearest vertex bounds the distance from above (d0); the closest triangle then has all
+    its vertices within d0 + L of the point (L: the longest edge; any point of a triangle lies
+    within L of each of its corners), so only the triangles touching such a vertex can hold the
+    closest point. For the GT vertices against a ~600k-face reconstruction this is ~3x faster
+    than building the AABB tree of the whole mesh (0.8 s against 2.4 s here).
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    vertices, faces = np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64)
+    tree = cKDTree(vertices)
+    d0 = tree.query(points)[0]
+    corners = vertices[faces]
+    longest = float(np.sqrt(max(((corners[:, i] - corners[:, (i + 1) % 3]) ** 2).sum(axis=1).max()
+                                for i in range(3))))
+    near = np.zeros(len(vertices), dtype=bool)
+    for ids in tree.query_ball_point(points, (d0 + longest) * (1 + 1e-12)):
+        near[ids] = True
+    candidates = faces[near[faces].any(axis=1)]
+    d2 = igl.point_mesh_squared_distance(points, vertices, np.ascontiguousarray(candidates))[0]
+    return np.sqrt(d2)
 
 
 @dataclass(frozen=True)
@@ -201,29 +120,46 @@ def icp_similarity(
     each iteration (0 keeps all; robust to parts of the source the target lacks).
 
     Every step linearises the residuals n_i · (x_i − q_i) (q_i the exact closest surface point
-    of the current x_i, n_i its triangle's normal) in a scale σ, a rotation vector ω and a
+    of the current x_i, n_i its triangle's normal) in a scale step σ, a rotation vector ω and a
     translation τ about the current centroid c and RMS radius ρ (so that all 7 unknowns are
     dimensionless and comparable), x' = c + ρ ((1 + σ) exp(ω) (x − c)/ρ + τ), and solves the
     trimmed least-squares problem (minimum-norm, so a symmetry such as a sphere's rotation
-    stays where it is). It stops when |σ|, |ω| and |τ| fall below ``tol``.
+    stays where it is). A step whose scale factor 1 + σ would leave [1/2, 2] is shortened along
+    its direction (:func:`_limit_scale_step`), so the scale stays positive. It stops when |σ|,
+    |ω| and |τ| fall below ``tol``.
     """
     src = np.asarray(source, dtype=np.float64).reshape(-1, 3)
     if not 0.0 <= trim < 1.0:
         raise ValueError(f"trim is the fraction of correspondences dropped, in [0, 1); got {trim}")
+    # One BLAS thread: two threads fighting for two shared cores made the 18000 x 7 lstsq of
+    # every step 7-10x slower (68 ms against 10 ms here), and it runs up to max_iter times.
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _icp_loop(src, target, init, with_scale, trim, max_iter, tol, reverse_points, source_normals)
+
+
+def _icp_loop(src: np.ndarray, target: TriangleSurface, init: tuple[float, np.ndarray, np.ndarray] | None,
+              with_scale: bool, trim: float, max_iter: int, tol: float, reverse_points: np.ndarray | None,
+              source_normals: np.ndarray | None) -> ICPResult:
+    """The iterations of :func:`icp_similarity` (same arguments, checked)."""
     s, R, t = (1.0, np.eye(3), np.zeros(3)) if init is None else init
     s, R, t = float(s), np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)
     n_keep = max(7, int(round(len(src) * (1.0 - trim))))
-    converged, it, f = False, 0, None
+    # A similarity keeps nearest neighbours: the source point nearest to a target point g under
+    # (s, R, t) is the one nearest to R^T (g - t) / s, so one tree over the source serves all steps.
+    source_tree = cKDTree(src) if reverse_points is not None else None
+    converged, it = False, 0
     for it in range(1, max_iter + 1):
         x = s * src @ R.T + t
-        dist, q, f = target.closest(x, hint=f)
+        dist, q, f = target.closest(x)
         keep = np.argsort(dist, kind="stable")[:n_keep]
         A, r, c, rho = _point_to_plane_rows(x[keep], q[keep], target.normals[f[keep]], with_scale)
         if reverse_points is not None:
-            rows, rr = _reverse_rows(s * src @ R.T + t, reverse_points, source_normals, R, c, rho, with_scale)
+            nearest = source_tree.query((reverse_points - t) @ R / s)[1]
+            rows, rr = _reverse_rows(x[nearest], reverse_points, None if source_normals is None
+                                     else source_normals[nearest], R, c, rho, with_scale)
             A = np.concatenate([A, rows])
             r = np.concatenate([r, rr])
-        delta = np.linalg.lstsq(A, -r, rcond=1e-10)[0]
+        delta = _limit_scale_step(np.linalg.lstsq(A, -r, rcond=1e-10)[0])
         sigma, omega, tau = delta[0], delta[1:4], delta[4:]
         dR = _rotvec_to_matrix(omega)
         # x' = c + (1+σ) dR (x − c) + ρ τ applied on top of x = s R p + t.
@@ -231,9 +167,28 @@ def icp_similarity(
         if max(abs(sigma), np.abs(omega).max(), np.abs(tau).max()) < tol:
             converged = True
             break
-    dist, _, _ = target.closest(s * src @ R.T + t, hint=f)
+    dist, _, _ = target.closest(s * src @ R.T + t)
     rms = float(np.sqrt(np.mean(np.sort(dist)[:n_keep] ** 2)))
     return ICPResult(s, R, t, it, rms, converged)
+
+
+def _limit_scale_step(delta: np.ndarray) -> np.ndarray:
+    """The step (σ, ω, τ), shortened along its own direction where its scale factor 1 + σ would
+    leave [1/2, 2].
+
+    Far from the target a Gauss–Newton step can ask for σ < −1: applied as it was, 1 + σ flipped
+    the sign of the scale (a run logged "ICP changed the scale by x-1.22"; one test case asks for
+    σ = −7). A log-scale e^σ cannot flip, but it turns the same case's later σ = 137 into a
+    factor of 1e59. Limiting each step to halving or doubling keeps the scale positive and
+    bounded and leaves every ordinary step (|σ| of 1e-2 and less near convergence) untouched,
+    so converged results are those of the plain step.
+    """
+    sigma = float(delta[0])
+    if sigma < -0.5:
+        return delta * (-0.5 / sigma)
+    if sigma > 1.0:
+        return delta * (1.0 / sigma)
+    return delta
 
 
 def _point_to_plane_rows(x: np.ndarray, q: np.ndarray, n: np.ndarray, with_scale: bool,
@@ -253,17 +208,15 @@ def _point_to_plane_rows(x: np.ndarray, q: np.ndarray, n: np.ndarray, with_scale
     return A, r, c, rho
 
 
-def _reverse_rows(moved: np.ndarray, reverse_points: np.ndarray, source_normals: np.ndarray | None,
+def _reverse_rows(xr: np.ndarray, reverse_points: np.ndarray, normals: np.ndarray | None,
                   R: np.ndarray, c: np.ndarray, rho: float, with_scale: bool) -> tuple[np.ndarray, np.ndarray]:
     """The reverse term's rows and residuals: each target point pulls on its nearest moved
-    source point (``moved`` (N,3)), point-to-plane with the source normals (rotated by R),
-    else point-to-point (three rows a point), about the same c and ρ."""
-    # Target points pull on their nearest source points: x_k + ρ(σ y_k + ω × y_k + τ) ≈ g_k.
-    nearest = cKDTree(moved).query(reverse_points)[1]
-    xr = moved[nearest]
+    source point ``xr`` (P,3), point-to-plane with that point's source normal (P,3, rotated by
+    R), else point-to-point (three rows a point), about the same c and ρ:
+    x_k + ρ(σ y_k + ω × y_k + τ) ≈ g_k."""
     yr = (xr - c) / rho
-    if source_normals is not None:
-        nr = source_normals[nearest] @ R.T
+    if normals is not None:
+        nr = normals @ R.T
         rows = np.concatenate([np.einsum("ij,ij->i", nr, yr)[:, None], np.cross(yr, nr), nr], axis=1)
         rr = np.einsum("ij,ij->i", nr, xr - reverse_points) / rho
     else:

@@ -9,8 +9,9 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from moomins.eval.chamfer import chamfer_distance
-from moomins.eval.icp import TriangleSurface, closest_points_on_triangles, icp_similarity
+from moomins.eval.icp import TriangleSurface, distances_to_mesh, icp_similarity
 from moomins.geometry import random_rotations_exact_angle, rotation_angle_deg
+from tests.eval.brute_force import brute_distances, closest_points_on_triangles
 
 
 def _blob(subdiv: int, scale: float = 50.0, seed: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -72,30 +73,42 @@ def test_point_triangle_by_hand() -> None:
 
 def test_surface_query_is_exact_against_brute_force() -> None:
     V, F = _blob(2, scale=1.0)
-    F = np.vstack([F, [[0, 40, 90], [3, 100, 150]]])  # a few huge triangles: another radius bucket
+    F = np.vstack([F, [[0, 40, 90], [3, 100, 150]]])  # a few huge triangles among small ones
     rng = np.random.default_rng(0)
     P = rng.normal(size=(400, 3)) * rng.choice([0.05, 0.5, 1.0, 5.0, 50.0], size=(400, 1))
-    tri = V[F]
-    M = len(F)
-    d2_all, _ = closest_points_on_triangles(
-        np.repeat(P, M, axis=0), *(np.tile(tri[:, i], (len(P), 1)) for i in range(3))
-    )
-    brute = np.sqrt(d2_all.reshape(len(P), M).min(axis=1))
-    for k0 in (1, 8):  # k0 = 1: the nearest centroid is often not the closest face, widening must find it
-        surf = TriangleSurface(V, F, k0=k0)
-        d, cp, f = surf.closest(P)
-        assert np.abs(d - brute).max() < 1e-12
-    assert len(surf._buckets) >= 2
+    brute = brute_distances(P, V, F)
+    surf = TriangleSurface(V, F)
+    d, cp, f = surf.closest(P)
+    assert np.abs(d - brute).max() < 1e-12
     assert np.allclose(np.linalg.norm(P - cp, axis=1), d, atol=1e-12)
+    tri = V[F]
     d_f, _ = closest_points_on_triangles(P, *(tri[f, i] for i in range(3)))
     assert np.allclose(np.sqrt(d_f), d, atol=1e-12)  # the returned face is the one found
     # Exact to the triangle, not to sampled points: a point above a face centre.
     centre = tri[5].mean(0)
     above = centre + surf.normals[5] * 1e-3
     assert abs(surf.closest(above[None])[0][0] - 1e-3) < 1e-12
-    # A hint changes nothing but the time.
-    d_h, _, _ = surf.closest(P, hint=np.zeros(len(P), dtype=np.int64))
-    assert np.array_equal(d_h, d)
+
+
+def test_far_points_on_few_long_triangles_are_exact() -> None:
+    """The bushing pile's case: a tube of long thin triangles and points far from it (inside
+    the bore, beyond the ends, off to the side), float64 against all triangles."""
+    tube = trimesh.creation.annulus(r_min=8.0, r_max=15.0, height=20.0, sections=64)
+    rng = np.random.default_rng(1)
+    P = rng.normal(size=(300, 3)) * [12.0, 12.0, 25.0] + rng.choice([0.0, 30.0], size=(300, 1))
+    d, _, _ = TriangleSurface(tube.vertices, tube.faces).closest(P)
+    assert np.abs(d - brute_distances(P, tube.vertices, tube.faces)).max() < 1e-12
+
+
+def test_distances_of_few_points_to_a_large_mesh_are_exact() -> None:
+    V, F = _blob(3)
+    rng = np.random.default_rng(2)
+    on = V[rng.choice(len(V), 40, replace=False)] + rng.normal(scale=0.5, size=(40, 3))
+    far = rng.normal(size=(20, 3)) * 80.0  # beyond the nearest-vertex bound of a fine mesh
+    P = np.vstack([on, far, V[:3]])  # and points on vertices (distance 0)
+    d = distances_to_mesh(P, V, F)
+    assert np.abs(d - brute_distances(P, V, F)).max() < 1e-12
+    assert np.all(d[-3:] == 0.0)
 
 
 def test_chamfer_of_a_mesh_with_itself_is_zero() -> None:
@@ -187,3 +200,30 @@ def test_symmetric_term_keeps_similarity_icp_from_collapsing() -> None:
                                   source_normals=np.asarray(est.vertex_normals))
     assert one_way.scale < 0.6  # the failure this guards against
     assert 0.85 < symmetric.scale < 1.1 and 0.85 < with_normals.scale < 1.1
+
+
+def test_a_step_that_would_flip_the_scale_is_limited(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A box started far off a sphere: Gauss–Newton steps ask for σ < −1 (applied as 1 + σ they
+    flipped the scale's sign again and again: σ down to −7.5 and a scale of ~0 after 15 steps,
+    RMS 10.8); each step's factor now stays in [1/2, 2] and the box settles inside the sphere."""
+    steps: list[float] = []
+    lstsq = np.linalg.lstsq
+
+    def recording(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202 - np.linalg.lstsq's
+        solution = lstsq(*args, **kwargs)
+        steps.append(float(solution[0][0]))
+        return solution
+
+    monkeypatch.setattr(np.linalg, "lstsq", recording)
+    gt = trimesh.creation.icosphere(2, 1.0)
+    est = trimesh.creation.box((2.0, 2.0, 0.6))
+    scales = []
+    for max_iter in range(1, 16):
+        res = icp_similarity(est.vertices, TriangleSurface(gt.vertices, gt.faces),
+                             init=(0.8616, np.eye(3), np.array([1.392, -2.368, -1.323])), max_iter=max_iter,
+                             reverse_points=gt.vertices, source_normals=np.asarray(est.vertex_normals))
+        scales.append(res.scale)
+    assert min(steps) < -1.0  # the case is the one that flipped the sign
+    ratios = np.array(scales[1:]) / np.array(scales[:-1])
+    assert scales[0] > 0 and np.all(ratios >= 0.5 - 1e-12) and np.all(ratios <= 2.0 + 1e-12)
+    assert 0.6 < scales[-1] < 0.7 and res.rms < 0.05  # the box's corners (radius 1.45 x s) near the sphere

@@ -26,8 +26,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from scipy import ndimage
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from threadpoolctl import threadpool_limits
 from torch import Tensor
 
 
@@ -46,17 +48,20 @@ class TSDFVolume:
     weight: np.ndarray
 
 
-def backproject(depth: Tensor, K: Tensor, R: Tensor, t: Tensor) -> Tensor:
-    """World points (P,3) of the pixels with depth > 0 of one view with T_c_w = (R, t).
+def backproject(depths: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """World points (P,3) float32 of the pixels with depth > 0 of V views with T_c_w = (R_k, t_k).
 
-    depth (H,W) z-depth in the camera frame; K OpenCV (pixel centre (u, v) at (u, v)).
+    depths (V,H,W) z-depth in each camera frame; K OpenCV (pixel centre (u, v) at (u, v)).
+    numpy, not torch: 64 small torch calls cost more than the fusion itself on two busy cores.
     """
-    v, u = torch.nonzero(depth > 0, as_tuple=True)
-    z = depth[v, u]
-    x = (u.to(z.dtype) - K[0, 2]) / K[0, 0] * z
-    y = (v.to(z.dtype) - K[1, 2]) / K[1, 1] * z
-    cam = torch.stack([x, y, z], dim=-1)
-    return (cam - t) @ R  # R^T (x_c - t)
+    depths, K = np.asarray(depths, dtype=np.float32), np.asarray(K, dtype=np.float32)
+    R, t = np.asarray(R, dtype=np.float32), np.asarray(t, dtype=np.float32)
+    k, v, u = np.nonzero(depths > 0)
+    z = depths[k, v, u]
+    x = (u.astype(np.float32) - K[0, 2]) / K[0, 0] * z
+    y = (v.astype(np.float32) - K[1, 2]) / K[1, 1] * z
+    cam = np.stack([x, y, z], axis=-1) - t[k]
+    return np.einsum("pi,pij->pj", cam, R[k])  # R_k^T (x_c - t_k)
 
 
 def band_voxels(points: np.ndarray, origin: np.ndarray, voxel: float, dims: tuple[int, int, int],
@@ -72,21 +77,22 @@ def band_voxels(points: np.ndarray, origin: np.ndarray, voxel: float, dims: tupl
 
 
 def fuse(
-    depths: Tensor,
-    K: Tensor,
-    R: Tensor,
-    t: Tensor,
+    depths: np.ndarray | Tensor,
+    K: np.ndarray | Tensor,
+    R: np.ndarray | Tensor,
+    t: np.ndarray | Tensor,
     voxel: float,
     trunc: float,
 ) -> TSDFVolume:
-    """TSDF of V depth maps (V,H,W) seen by cameras T_c_w = (R (V,3,3), t (V,3)) with intrinsics K.
+    """TSDF of V depth maps (V,H,W) seen by cameras T_c_w = (R (V,3,3), t (V,3)) with intrinsics K
+    (numpy arrays or CPU tensors).
 
     The grid covers the bounding box of the observed (back-projected) points padded by ``trunc``
     + 2 voxels, so it holds the whole band whatever the object's shape.
     """
-    depths = depths.float()
-    K, R, t = K.float(), R.float(), t.float()
-    points = torch.cat([backproject(depths[k], K, R[k], t[k]) for k in range(depths.shape[0])]).double().numpy()
+    depths = np.asarray(depths, dtype=np.float32)
+    K, R, t = (np.asarray(a, dtype=np.float64) for a in (K, R, t))
+    points = backproject(depths, K, R, t).astype(np.float64)
     if len(points) == 0:
         raise ValueError("TSDF fusion: no view observed any surface (all depths are 0)")
     pad = trunc + 2 * voxel
@@ -95,8 +101,7 @@ def fuse(
     band = band_voxels(points, origin, voxel, dims, int(np.ceil(trunc / voxel)) + 1)
     index = np.nonzero(band)
     centres = np.stack(index, axis=1) * voxel + origin
-    tsdf_sum, weight = integrate(centres, depths.numpy(), K.double().numpy(), R.double().numpy(),
-                                 t.double().numpy(), trunc)
+    tsdf_sum, weight = integrate(centres, depths, K, R, t, trunc)
     tsdf = np.ones(dims, dtype=np.float32)
     weights = np.zeros(dims, dtype=np.float32)
     tsdf[index] = np.where(weight > 0, tsdf_sum / np.maximum(weight, 1.0), 1.0)
@@ -105,44 +110,64 @@ def fuse(
 
 
 def integrate(centres: np.ndarray, depths: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray,
-              trunc: float, chunk: int = 1 << 15) -> tuple[np.ndarray, np.ndarray]:
+              trunc: float, chunk: int = 4096) -> tuple[np.ndarray, np.ndarray]:
     """Sum of per-view TSDF values and number of updates (P,) of voxel centres (P,3), all views.
 
-    Plain float32 numpy on chunks of voxels (all views per chunk), so the temporaries stay in
-    cache; numpy is single-threaded, which on shared cores is faster and far steadier than torch
-    threads competing for them (measured: 1.3 s against 2–30 s for 600k voxels x 64 views). K is
-    folded into the view matrices (h = K (R x + t): z = h_z, pixel = round(h_xy / h_z)), and each
-    depth map gets a border of zeros so a voxel projecting outside the image reads "no observation".
+    Plain float32 numpy on chunks of voxels against all views at once (arrays (chunk, V)), with
+    one BLAS thread. K is folded into the view matrices (h = K (R x + t): z = h_z, pixel =
+    round(h_xy / h_z)), and the depth maps get a border of zeros so a voxel projecting outside
+    the image reads "no observation". The pixel's flat index is formed in float32 (exact: it
+    stays below 2^24) so that one integer conversion serves both image axes.
+
+    Why this shape (measured under load on the 2-core machine, 2.2M voxels x 64 views): the
+    former loop made one (chunk, 3) x (3, 3) product per view; OpenBLAS's two threads fighting
+    for the two shared cores doubled its time (57 s against 28 s with one thread), and 64 small
+    calls per chunk paid Python's overhead each. Here three (chunk, 3) x (3, V) products project
+    a chunk into every view, and the masking avoids ``np.where`` (several times the cost of a
+    multiply by the boolean mask).
     """
     n_views, height, width = depths.shape
     padded = np.zeros((n_views, height + 2, width + 2), dtype=np.float32)
     padded[:, 1:-1, 1:-1] = depths
-    flat = padded.reshape(n_views, -1)
+    flat = padded.reshape(-1)
+    if flat.size >= 1 << 24:
+        raise ValueError(f"TSDF fusion: {n_views} views of {height}x{width} exceed float32 pixel indices")
     P = np.einsum("ab,vbc->vac", K, R).astype(np.float32)  # (V,3,3)
     q = np.einsum("ab,vb->va", K, t).astype(np.float32)  # (V,3)
+    rows = [np.ascontiguousarray(P[:, j, :].T) for j in range(3)]  # (3,V) each: h_j = x @ rows[j] + q_j
+    stride = np.float32(width + 2)
+    # Flat index of pixel (u, v) of view k in the padded maps: k (H+2)(W+2) + (v+1)(W+2) + (u+1).
+    offset = (np.arange(n_views) * (height + 2) * (width + 2) + width + 3).astype(np.float32)
     centres = np.ascontiguousarray(centres, dtype=np.float32)
     tsdf_sum = np.zeros(len(centres), dtype=np.float32)
     weight = np.zeros(len(centres), dtype=np.float32)
-    stride = width + 2
-    for start in range(0, len(centres), chunk):
-        x = centres[start:start + chunk]
-        acc_t, acc_w = tsdf_sum[start:start + chunk], weight[start:start + chunk]
-        for k in range(n_views):
-            h = x @ P[k].T
-            h += q[k]
-            z = h[:, 2]
-            inv_z = 1.0 / np.maximum(z, 1e-12)
-            u = np.rint(h[:, 0] * inv_z).astype(np.int32)
-            v = np.rint(h[:, 1] * inv_z).astype(np.int32)
-            np.clip(u, -1, width, out=u)
-            np.clip(v, -1, height, out=v)
-            d = flat[k][(v + 1) * stride + (u + 1)]
+    with threadpool_limits(limits=1, user_api="blas"):
+        for start in range(0, len(centres), chunk):
+            x = centres[start:start + chunk]
+            z = x @ rows[2]
+            z += q[:, 2]
+            safe_z = np.maximum(z, np.float32(1e-12))
+            index = _pixel(x @ rows[1], q[:, 1], safe_z, height)
+            index *= stride
+            index += _pixel(x @ rows[0], q[:, 0], safe_z, width)
+            index += offset
+            d = np.take(flat, index.astype(np.int64))
             sdf = d - z
             update = (d > 0) & (sdf >= -trunc) & (z > 0)
-            np.minimum(sdf / trunc, 1.0, out=sdf)
-            acc_t += np.where(update, sdf, 0.0)
-            acc_w += update
+            sdf /= np.float32(trunc)
+            np.minimum(sdf, np.float32(1.0), out=sdf)
+            sdf *= update
+            tsdf_sum[start:start + chunk] = sdf.sum(axis=1)
+            weight[start:start + chunk] = np.count_nonzero(update, axis=1)
     return tsdf_sum, weight
+
+
+def _pixel(h: np.ndarray, offset: np.ndarray, z: np.ndarray, size: int) -> np.ndarray:
+    """Nearest pixel coordinate (chunk, V) along one image axis, float32, clipped to [-1, size]."""
+    h += offset
+    h /= z
+    np.rint(h, out=h)
+    return np.clip(h, -1, size, out=h)
 
 
 def extract_surface(volume: TSDFVolume) -> tuple[np.ndarray, np.ndarray]:
@@ -166,16 +191,42 @@ def extract_surface(volume: TSDFVolume) -> tuple[np.ndarray, np.ndarray]:
 
 
 def largest_component(vertices: np.ndarray, faces: np.ndarray):  # noqa: ANN201 - trimesh.Trimesh
-    """The connected component with the most faces, as a ``trimesh.Trimesh``."""
+    """The connected component with the most faces, as a ``trimesh.Trimesh`` (small holes filled).
+
+    What ``max(mesh.split(only_watertight=False), key=face count)`` gives (the first of equal
+    size; trimesh's submesh with its hole repair), but with the components labelled by one
+    sparse-graph pass and only the largest one built: ``split`` built a mesh and repaired the
+    holes of each of the ~900 scraps a real reconstruction leaves (13 s against ~1.5 s for 600k
+    faces under load).
+    """
     import trimesh
 
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=True)
     if len(mesh.faces) == 0:
         return mesh
-    parts = mesh.split(only_watertight=False)
-    if len(parts) <= 1:
+    labels = face_components(mesh.faces)
+    sizes = np.bincount(labels)
+    if len(sizes) <= 1:
         return mesh
-    return max(parts, key=lambda part: len(part.faces))
+    # scipy numbers the components in the order of their first face, as split orders its parts.
+    keep = np.flatnonzero(labels == int(np.argmax(sizes)))
+    return mesh.submesh([keep], only_watertight=False, repair=True)[0]
 
 
-__all__ = ["TSDFVolume", "backproject", "band_voxels", "fuse", "integrate", "extract_surface", "largest_component"]
+def face_components(faces: np.ndarray) -> np.ndarray:
+    """(F,) component label of each face; faces are adjacent across an edge used by exactly two."""
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    key = edges[:, 0] * (int(faces.max()) + 1) + edges[:, 1]
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    # Runs of equal keys: an edge shared by exactly two faces is a run of length two.
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    lengths = np.diff(np.r_[starts, len(key)])
+    pairs = order[starts[lengths == 2, None] + np.arange(2)] // 3
+    n = len(faces)
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
+
+
+__all__ = ["TSDFVolume", "backproject", "band_voxels", "fuse", "integrate", "extract_surface", "largest_component",
+           "face_components"]

@@ -11,8 +11,9 @@ import torch
 from scipy.spatial import cKDTree
 
 from moomins.eval.mesh import MeshOptions, extract_mesh, fibonacci_sphere, virtual_cameras, write_mesh
-from moomins.eval.tsdf import extract_surface, fuse, largest_component
+from moomins.eval.tsdf import extract_surface, fuse, integrate, largest_component
 from moomins.geometry import matrix_to_quaternion
+from tests.eval.brute_force import brute_integrate
 
 # Coarser than the defaults (R/100, 256 px, 64 views) to keep the test fast; still >= 60 views.
 FAST = MeshOptions(n_views=60, resolution=128, voxels_per_radius=50)
@@ -88,11 +89,11 @@ def gt_to_est(gt_points: np.ndarray, mesh) -> np.ndarray:  # noqa: ANN001
     return cKDTree(np.vstack([samples, mesh.vertices])).query(gt_points)[0]
 
 
-def test_tsdf_of_exact_depth_maps_recovers_a_sphere() -> None:
-    radius = 2.0
-    options = MeshOptions(n_views=60, resolution=96)
+def sphere_depths(radius: float, options: MeshOptions) -> tuple[np.ndarray, ...]:
+    """(K, R, t, depths (V,H,W)) of exact z-depth maps of a sphere at the origin."""
     K, R, t = virtual_cameras(np.zeros(3), 1.1 * radius, options)
-    v, u = np.mgrid[0:96, 0:96].astype(float)
+    size = options.resolution
+    v, u = np.mgrid[0:size, 0:size].astype(float)
     rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
     depths = []
     for k in range(len(R)):  # z-depth of the first hit of each pixel ray with the sphere
@@ -101,14 +102,56 @@ def test_tsdf_of_exact_depth_maps_recovers_a_sphere() -> None:
         a, b, c = (d * d).sum(-1), 2 * d @ centre, centre @ centre - radius**2
         disc = b * b - 4 * a * c
         depths.append(np.where(disc > 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), 0.0))
+    return K, R, t, np.stack(depths)
+
+
+def test_tsdf_of_exact_depth_maps_recovers_a_sphere() -> None:
+    radius = 2.0
+    K, R, t, depths = sphere_depths(radius, MeshOptions(n_views=60, resolution=96))
     voxel = radius / 40
-    volume = fuse(torch.tensor(np.stack(depths)), torch.tensor(K), torch.tensor(R), torch.tensor(t), voxel, 5 * voxel)
+    volume = fuse(torch.tensor(depths), torch.tensor(K), torch.tensor(R), torch.tensor(t), voxel, 5 * voxel)
     mesh = largest_component(*extract_surface(volume))
     error = np.abs(np.linalg.norm(mesh.vertices, axis=1) - radius)
     assert error.mean() < 0.003 * radius and error.max() < 0.02 * radius
     assert mesh.is_watertight
     # Outward orientation and the right volume (no inner surface at the edge of the band).
     assert abs(mesh.volume - 4 / 3 * math.pi * radius**3) < 0.02 * 4 / 3 * math.pi * radius**3
+
+
+def test_fusion_follows_the_rule_voxel_by_voxel() -> None:
+    """The vectorised float32 fusion against the rule applied voxel by voxel, view by view, in
+    float64, on voxels in and around a sphere (in front, in the band, behind, outside every view).
+    Float32 rounding may move a projection that falls within ~1e-6 px of a pixel border to the
+    other pixel: at most a few voxel-views of the ~10^5 differ."""
+    radius = 1.0
+    K, R, t, depths = sphere_depths(radius, MeshOptions(n_views=12, resolution=48))
+    rng = np.random.default_rng(0)
+    centres = rng.uniform(-1.6, 1.6, size=(3000, 3))
+    fast_sum, fast_weight = integrate(centres, depths.astype(np.float32), K, R, t, trunc=0.15)
+    ref_sum, ref_weight = brute_integrate(centres, depths.astype(np.float32), K, R, t, trunc=0.15)
+    assert 0.2 < (ref_weight > 0).mean() < 0.95  # observed and unobserved voxels both occur
+    same = fast_weight == ref_weight
+    assert same.mean() > 0.998
+    assert np.abs(fast_sum[same] - ref_sum[same]).max() < 1e-4
+
+
+def test_largest_component_is_that_of_trimesh_split() -> None:
+    """Three spheres of different sizes, the largest with a one-triangle hole (split's repair
+    fills it): the same vertices, in the same order, and the same faces as split's largest part."""
+    import trimesh
+
+    big = trimesh.creation.icosphere(3, 1.0)
+    big = trimesh.Trimesh(big.vertices, big.faces[1:], process=False)  # a hole
+    parts = [trimesh.creation.icosphere(1, 0.2).apply_translation([3.0, 0, 0]), big,
+             trimesh.creation.icosphere(2, 0.3).apply_translation([0, 3.0, 0])]
+    merged = trimesh.util.concatenate(parts)
+    mesh = largest_component(merged.vertices, merged.faces)
+    reference = max(trimesh.Trimesh(merged.vertices, merged.faces, process=True).split(only_watertight=False),
+                    key=lambda part: len(part.faces))
+    assert len(mesh.faces) == len(big.faces) + 1 and mesh.is_watertight
+    assert np.array_equal(mesh.vertices, reference.vertices)
+    rows = [faces[np.lexsort(faces.T[::-1])] for faces in (mesh.faces, reference.faces)]
+    assert np.array_equal(rows[0], rows[1])
 
 
 def _check(mesh, radius: float, est_to_gt: np.ndarray, back: np.ndarray, gt_mesh) -> None:  # noqa: ANN001

@@ -6,7 +6,8 @@ option at fault and what to do) and exits with a non-zero code, without a traceb
 
 from __future__ import annotations
 
-from typing import Any
+import sys
+from typing import Callable
 
 
 class MoominsError(Exception):
@@ -23,15 +24,6 @@ class ConfigError(MoominsError):
     """A configuration value is invalid or names something that does not exist."""
 
 
-def reject_unknown_keys(where: str, values: Any, options: type, also_allowed: tuple[str, ...] = ()) -> None:
-    """ConfigError naming ``where`` when the mapping ``values`` has keys that are not fields of
-    the dataclass ``options`` (nor in ``also_allowed``); the message lists the known fields."""
-    known = set(options.__dataclass_fields__)
-    unknown = set(values) - known - set(also_allowed)
-    if unknown:
-        raise ConfigError(f"{where}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
-
-
 class UnknownNameError(ConfigError, KeyError):
     """A registry lookup for a name nobody registered."""
 
@@ -41,3 +33,17 @@ class UnknownNameError(ConfigError, KeyError):
 
 class BackendUnavailableError(MoominsError):
     """A backend exists but cannot run here (no CUDA, no compiler, package not installed)."""
+
+
+def run_command(body: Callable[[], int]) -> int:
+    """Run a command line's ``body`` and return its exit code; a :class:`MoominsError` becomes its
+    one ``error: ...`` line on stderr and its ``exit_code``, Ctrl-C the line ``interrupted`` and 130
+    (the shell's code for SIGINT). Every entry point of the package ends this way."""
+    try:
+        return body()
+    except MoominsError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return error.exit_code
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

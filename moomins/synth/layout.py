@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from moomins.errors import ConfigError
-from moomins.synth.objects import ObjectModel
+from moomins.synth.model import ObjectModel
 
 REFERENCE_WIDTH = 640  # focal lengths are given for this width and scale with the image
 
@@ -201,7 +201,25 @@ def _unique_dirs(d: np.ndarray, tol: float = 1e-6) -> np.ndarray:
     return np.array(out)
 
 
+def _crease_edges(hull: ConvexHull) -> np.ndarray:
+    """Directions (E,3) of the hull's edges between facets that are not coplanar."""
+    out = []
+    for i, simplex in enumerate(hull.simplices):
+        for k, j in enumerate(hull.neighbors[i]):
+            if j > i and abs(hull.equations[i, :3] @ hull.equations[j, :3]) < 1 - 1e-9:
+                a, b = np.delete(simplex, k)
+                out.append(hull.points[b] - hull.points[a])
+    return np.array(out)
+
+
 def convex_hull(model: ObjectModel) -> _Hull:
+    """The object's collision hull: of its ``hull_points`` where it has them, else of its vertices."""
+    if model.hull_points is not None:
+        # Only the creases: the diagonals that triangulate a 16-gon's flat facets would square
+        # the edge pairs to test for no gain.
+        hull = ConvexHull(model.hull_points)
+        edges = _unique_dirs(_crease_edges(hull))
+        return _Hull(model.hull_points[hull.vertices], _unique_dirs(hull.equations[:, :3]), edges)
     hull = ConvexHull(model.vertices)
     pts = model.vertices[hull.vertices]
     normals = _unique_dirs(hull.equations[:, :3])
@@ -209,6 +227,7 @@ def convex_hull(model: ObjectModel) -> _Hull:
     e = np.concatenate([tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 1], tri[:, 0] - tri[:, 2]])
     # Triangulation diagonals inside flat facets add axes that are not needed; extra axes
     # never make the test wrong (any axis that separates, separates), only a little slower.
+    # They stay for the meshes of the original objects, so that their piles stay as they were.
     edges = _unique_dirs(e[np.linalg.norm(e, axis=1) > 1e-9])
     return _Hull(pts, normals, edges)
 
@@ -217,13 +236,18 @@ def _hulls_intersect(h: _Hull, Ra: np.ndarray, ta: np.ndarray, Rb: np.ndarray, t
                      clearance: float) -> bool:
     """True unless some separating axis separates the two posed hulls by ``clearance`` mm."""
     pa, pb = h.points @ Ra.T + ta, h.points @ Rb.T + tb
+
+    def separated(axes: np.ndarray) -> bool:
+        sa, sb = pa @ axes.T, pb @ axes.T
+        return bool(((sa.max(0) + clearance <= sb.min(0)) | (sb.max(0) + clearance <= sa.min(0))).any())
+
+    # The face normals first: they settle most tests, and the edge pairs (E^2 axes) are costly.
+    if separated(np.concatenate([h.normals @ Ra.T, h.normals @ Rb.T])):
+        return False
     ea, eb = h.edges @ Ra.T, h.edges @ Rb.T
     cross = np.cross(ea[:, None, :], eb[None, :, :]).reshape(-1, 3)
     nrm = np.linalg.norm(cross, axis=1)
-    axes = np.concatenate([h.normals @ Ra.T, h.normals @ Rb.T, cross[nrm > 1e-6] / nrm[nrm > 1e-6, None]])
-    sa, sb = pa @ axes.T, pb @ axes.T
-    apart = (sa.max(0) + clearance <= sb.min(0)) | (sb.max(0) + clearance <= sa.min(0))
-    return not bool(apart.any())
+    return not separated(cross[nrm > 1e-6] / nrm[nrm > 1e-6, None])
 
 
 def place_pile(model: ObjectModel, n: int, K: np.ndarray, width: int, height: int, floor: Floor,

@@ -20,7 +20,8 @@ densifier reports when one screen-space gradient holder per canonical Gaussian i
 instances.) ``mode="off"`` disables density control.
 
 Everything else is 2DGS's unchanged (REFERENCES.md), on this schedule for a 30k-step run and
-scaled by max_steps / 30000 (:func:`scaled_schedule`):
+scaled to the run by :mod:`moomins.schedule` (:func:`~moomins.schedule.scaled_density_steps`,
+whose :meth:`~moomins.schedule.Schedule.events` say when to gather, densify and reset):
     * statistics are gathered while step < densify_until (15000);
     * every ``densify_every`` (100) steps once step > densify_from (500): clone where the largest
       scale <= 0.01 x extent, else split into 2; then prune opacity < 0.05 and, once the first
@@ -40,7 +41,7 @@ densification after a reset comes ``densify_every`` = 100 steps later); a naive 
 3000-step run would leave 10 and prune EVERY surfel. So after each reset densification pauses
 for ``reset_pause`` (100) steps (gsplat's ``pause_refine_after_reset`` idea), and the reset
 interval never drops below ``min_reset_every`` (200) steps.
-``extent`` is ``system.extent``, the canonical radius the position learning rate also uses.
+``extent`` is the system's canonical radius, the one the position learning rate also uses.
 
 Screen radius. The fixed camera sees only the poses change between steps, so the screen radius
 of a surfel is computed at pruning time from the projection of ALL active instances (the largest
@@ -54,21 +55,29 @@ All parameter surgery goes through ``moomins.models.optim_ops`` (duplicate, spli
 reset_opacity), which keeps every surfel parameter, its parameter group and its Adam moments
 aligned row by row. ``max_surfels`` caps growth so CPU runs stay bounded: when the candidates
 exceed the budget, those with the largest mean gradient are densified.
-"""
 
+As gsplat's ``DefaultStrategy``: :meth:`DensityStrategy.initialize_state` makes the explicit
+:class:`DensityState` (checkpointed by the system) and :meth:`DensityStrategy.step_post_backward`
+takes the surfels, the optimizer, the state, the step's events and the render's
+:class:`RenderInfo`, which :func:`_check_info` checks before anything is read from it.
+"""
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Any, Optional
+from typing import Callable, Optional
 
-import lightning as L
 import torch
 from torch import Tensor
 
-from moomins.errors import ConfigError, reject_unknown_keys
+from moomins.configs.callbacks import DensityConfig
+from moomins.errors import ConfigError
+from moomins.geometry import quaternion_to_matrix
 from moomins.models import optim_ops
-from moomins.rasterizers.projection import quaternion_to_matrix
+from moomins.models.compose import ComposedScene
+from moomins.models.surfels import CanonicalSurfels
+from moomins.rasterizers import RasterOutput
+from moomins.schedule import Events
 
 log = logging.getLogger("moomins")
 
@@ -76,83 +85,97 @@ MODES = ("multi_instance", "standard", "off")
 
 
 @dataclass
-class DensityConfig:
-    """``callbacks.adc`` (conf/callbacks/default.yaml). Step counts are for ``reference_steps``."""
+class RenderInfo:
+    """What density control reads from one training render (gsplat's ``info``): the rasterizer's
+    per-surfel outputs and which canonical surfel each composed surfel is."""
 
-    mode: str = "multi_instance"
-    grad_threshold: float = 0.0002  # tau, NDC units
-    densify_from: int = 500
-    densify_until: int = 15000
-    densify_every: int = 100
-    reset_every: int = 3000
-    reference_steps: int = 30000
-    schedule_scale: Any = "auto"  # "auto" (max_steps / reference_steps) or a number
-    min_interval: int = 10  # the scaled densify interval never drops below this many steps
-    reset_pause: int = 100  # steps without densification after an opacity reset (not scaled)
-    min_reset_every: int = 200  # the scaled reset interval never drops below this
-    clone_scale: float = 0.01  # x extent: clone at or below, split above
-    prune_opacity: float = 0.05
-    reset_opacity: float = 0.01
-    prune_world_scale: float = 0.1  # x extent
-    prune_screen_px: float = 20.0
-    max_surfels: int = 20000
-    seed: int = 0
+    means2d: Tensor  # (M,2) projected centres; ``.grad`` after backward: the NDC positional gradient
+    visible: Tensor  # (M,) bool, radius > 0
+    canonical_index: Tensor  # (M,) long
+    n_canonical: int  # N of the canonical surfels the render used
+    K: Tensor  # (3,3) the camera (screen radii at pruning time)
+    width: int
+    height: int
+
+    @classmethod
+    def of(cls, raster: RasterOutput, scene: ComposedScene, n_canonical: int, K: Tensor, width: int,
+           height: int) -> "RenderInfo":
+        """The info of a render of ``scene`` (composed from ``n_canonical`` surfels) that gave ``raster``."""
+        return cls(raster.means2d, raster.visible, scene.canonical_index, int(n_canonical), K, int(width),
+                   int(height))
 
 
-@dataclass
-class Schedule:
-    """Step positions after scaling to the run length."""
-
-    densify_from: int
-    densify_until: int
-    densify_every: int
-    reset_every: int
-    reset_pause: int = 0
-
-    def paused(self, step: int) -> bool:
-        """True in the ``reset_pause`` steps strictly after an opacity reset (the reset step itself
-        densifies first, as 3DGS does at 3000)."""
-        last = (step // self.reset_every) * self.reset_every
-        return 0 < last < self.densify_until and 0 < step - last < self.reset_pause
-
-
-def scaled_schedule(config: DensityConfig, max_steps: int) -> Schedule:
-    """The 2DGS schedule (500, 15000, 100, 3000 of 30k steps) scaled to ``max_steps``.
-
-    Start, stop and reset interval scale with the run; the densification interval too but never
-    below ``min_interval``; the reset interval never below ``min_reset_every``; the pause after a
-    reset does not scale (see the module docstring).
-    """
-    scale = config.schedule_scale
-    scale = max_steps / float(config.reference_steps) if scale in (None, "auto") else float(scale)
-    every = max(int(config.min_interval), int(round(config.densify_every * scale)), 1)
-    return Schedule(
-        densify_from=int(round(config.densify_from * scale)),
-        densify_until=int(round(config.densify_until * scale)),
-        densify_every=every,
-        reset_every=max(every, int(config.min_reset_every), int(round(config.reset_every * scale))),
-        reset_pause=int(config.reset_pause),
-    )
+def _check_info(info: RenderInfo, n: int) -> bool:
+    """Assert the shapes density control relies on; False when there is no gradient to gather."""
+    m = info.canonical_index.shape[0]
+    assert info.n_canonical == n, f"the render used {info.n_canonical} canonical surfels, the model has {n}"
+    assert tuple(info.means2d.shape) == (m, 2), f"means2d {tuple(info.means2d.shape)} for {m} composed surfels"
+    assert tuple(info.visible.shape) == (m,), f"visible {tuple(info.visible.shape)} for {m} composed surfels"
+    return info.means2d.grad is not None
 
 
 @dataclass
 class DensityState:
-    """Explicit statistics, one row per canonical surfel (reset after every densification)."""
+    """Explicit statistics, one row per canonical surfel (reset after every densification), and the
+    generator of the split children."""
 
     grad_sum: Tensor  # (N,) sum of gradient norms (numerator of Eq. tau_new / tresh)
     count: Tensor  # (N,) number of visibilities (denominator)
+    generator: torch.Generator
     resets: int = 0  # opacity resets done
     densifications: int = 0
-    history: list = field(default_factory=list)  # one dict per densification (counts)
+    history: list = field(default_factory=list)  # one Densification per densification
 
     @staticmethod
-    def zeros(n: int, device: torch.device | str = "cpu") -> "DensityState":
-        return DensityState(torch.zeros(n, device=device), torch.zeros(n, device=device))
+    def zeros(n: int, device: torch.device | str = "cpu",
+              generator: Optional[torch.Generator] = None) -> "DensityState":
+        return DensityState(torch.zeros(n, device=device), torch.zeros(n, device=device),
+                            generator if generator is not None else torch.Generator())
 
-    def clear(self, n: int) -> None:
-        device = self.grad_sum.device
+    def clear(self, n: int, device: Optional[torch.device | str] = None) -> None:
+        """Zero statistics for ``n`` surfels (on ``device``, default the current one); counters and
+        generator are kept."""
+        device = self.grad_sum.device if device is None else device
         self.grad_sum = torch.zeros(n, device=device)
         self.count = torch.zeros(n, device=device)
+
+    def to_dict(self) -> dict:
+        """Plain tensors and numbers (a checkpoint is loaded with ``weights_only=True``)."""
+        return {"grad_sum": self.grad_sum.cpu(), "count": self.count.cpu(), "resets": self.resets,
+                "densifications": self.densifications, "generator": self.generator.get_state()}
+
+    @staticmethod
+    def from_dict(values: dict) -> "DensityState":
+        generator = torch.Generator()
+        generator.set_state(values["generator"])
+        return DensityState(values["grad_sum"], values["count"], generator, int(values["resets"]),
+                            int(values["densifications"]))
+
+
+@dataclass
+class Densification:
+    """What one densification did."""
+
+    cloned: int
+    split: int
+    pruned: int
+    surfels: int  # N afterwards
+
+
+@dataclass
+class DensityChange:
+    """What density control did after one step (nothing when both are empty)."""
+
+    densification: Optional[Densification] = None
+    opacity_reset: bool = False
+
+    def scalars(self) -> dict[str, float]:
+        """``adc/<name>`` values of what happened, for the run's logger."""
+        values = {} if self.densification is None else {f"adc/{k}": float(v) for k, v in
+                                                         vars(self.densification).items()}
+        if self.opacity_reset:
+            values["adc/opacity_reset"] = 1.0
+        return values
 
 
 def accumulate(state: DensityState, grad: Tensor, visible: Tensor, canonical_index: Tensor, mode: str) -> None:
@@ -206,30 +229,28 @@ def screen_radii(means: Tensor, quats: Tensor, scales: Tensor, K: Tensor, cutoff
     return torch.where(bounded, radius, torch.zeros_like(radius))
 
 
-def canonical_screen_radii(system: Any) -> Tensor:
-    """(N,) largest screen radius of each canonical surfel over all active instances."""
+def canonical_screen_radii(scene: ComposedScene, n: int, K: Tensor) -> Tensor:
+    """(n,) largest screen radius of each canonical surfel over the copies in ``scene`` (all active instances)."""
     with torch.no_grad():
-        active = torch.nonzero(system.poses.active, as_tuple=False).squeeze(1)
-        scene = system.compose(active, dropout=False)
-        radii = screen_radii(scene.means, scene.quats, scene.scales, system.K)
-        out = torch.zeros(system.surfels.n, device=radii.device, dtype=radii.dtype)
+        radii = screen_radii(scene.means, scene.quats, scene.scales, K)
+        out = torch.zeros(n, device=radii.device, dtype=radii.dtype)
         return out.scatter_reduce(0, scene.canonical_index, radii, reduce="amax", include_self=True)
 
 
 def densify_and_prune(
-    system: Any,
+    surfels: CanonicalSurfels,
+    optimizer: Optional[torch.optim.Optimizer],
     state: DensityState,
     config: DensityConfig,
+    extent: float,
     prune_big: bool,
-    generator: Optional[torch.Generator] = None,
-) -> dict[str, int]:
+    radii: Callable[[], Tensor],
+) -> Densification:
     """One densification: clone, split, prune (in this order, as 3DGS), statistics reset.
 
-    Returns the counts {"cloned", "split", "pruned", "surfels"}.
+    ``radii``: () -> (N,) canonical screen radii of the surfels at pruning time (only called when
+    ``prune_big``). Split children are drawn from ``state.generator``.
     """
-    surfels = system.surfels
-    optimizer = system.surfel_optimizer()
-    extent = float(system.extent)
     n0 = surfels.n
     grads = mean_gradient(state)
     with torch.no_grad():
@@ -250,13 +271,13 @@ def densify_and_prune(
     n_clone = int(clone.sum())
     # The clones were appended; they are not split (3DGS pads the split mask with False).
     split_padded = torch.cat([split, torch.zeros(n_clone, dtype=torch.bool, device=split.device)])
-    optim_ops.split(surfels, optimizer, split_padded, generator=generator)
+    optim_ops.split(surfels, optimizer, split_padded, generator=state.generator)
 
     with torch.no_grad():
         prune = torch.sigmoid(surfels.params["opacity_logits"]) < config.prune_opacity
         if prune_big:
             world = torch.exp(surfels.params["log_scales"]).max(dim=-1).values > config.prune_world_scale * extent
-            screen = canonical_screen_radii(system) > config.prune_screen_px
+            screen = radii() > config.prune_screen_px
             prune = prune | world | screen
         if bool(prune.all()):
             # Never prune everything: an empty canonical object cannot recover.
@@ -265,109 +286,68 @@ def densify_and_prune(
     optim_ops.remove(surfels, optimizer, prune)
     state.clear(surfels.n)
     state.densifications += 1
-    counts = {"cloned": n_clone, "split": int(split.sum()), "pruned": int(prune.sum()), "surfels": surfels.n}
-    state.history.append(counts)
-    return counts
+    done = Densification(cloned=n_clone, split=int(split.sum()), pruned=int(prune.sum()), surfels=surfels.n)
+    state.history.append(done)
+    return done
 
 
-class DensityControl(L.Callback):
-    """Multi-instance (or standard) ADC as a Lightning callback; see the module docstring.
+class DensityStrategy:
+    """Multi-instance (or standard) ADC with explicit state; see the module docstring.
 
-    Reads ``system.last_render`` (``means2d`` with its ``.grad``, ``visible``, ``canonical_index``,
-    ``n_canonical``) after every training step.
+    Args:
+        config: ``callbacks.adc`` (``mode`` multi_instance or standard).
+        seed: the run's seed (the split children's generator starts at seed + 101).
     """
 
-    def __init__(self, config: DensityConfig, max_steps: int) -> None:
-        if config.mode not in MODES:
-            raise ConfigError(f"adc.mode must be one of {MODES}, got {config.mode!r}")
+    def __init__(self, config: DensityConfig, seed: int) -> None:
+        if config.mode not in MODES or config.mode == "off":
+            raise ConfigError(f"adc.mode must be one of {MODES[:2]} for density control, got {config.mode!r}")
         self.config = config
-        self.schedule = scaled_schedule(config, max_steps)
-        self.state: Optional[DensityState] = None
-        self.generator = torch.Generator().manual_seed(int(config.seed) + 101)
+        self.seed = int(seed)
         self._warned = False
 
-    def _ensure_state(self, system: Any) -> DensityState:
-        n = system.surfels.n
-        device = system.surfels.params["means"].device
-        if self.state is None or self.state.grad_sum.shape[0] != n or self.state.grad_sum.device != device:
-            old = self.state
-            self.state = DensityState.zeros(n, device)
-            if old is not None:
-                self.state.resets, self.state.densifications = old.resets, old.densifications
-        return self.state
+    def initialize_state(self, n: int, device: torch.device | str = "cpu") -> DensityState:
+        """Zero statistics for ``n`` canonical surfels."""
+        return DensityState.zeros(n, device, torch.Generator().manual_seed(self.seed + 101))
 
-    def on_train_batch_end(self, trainer: L.Trainer, system: Any, outputs: Any, batch: Any, batch_idx: int) -> None:
-        events = self.after_step(system, int(trainer.global_step))
-        if events:
-            _log_metrics(system, {f"adc/{k}": float(v) for k, v in events.items()}, int(trainer.global_step))
+    def step_post_backward(
+        self,
+        surfels: CanonicalSurfels,
+        optimizer: Optional[torch.optim.Optimizer],
+        state: DensityState,
+        events: Events,
+        info: RenderInfo,
+        extent: float,
+        compose_all: Callable[[], ComposedScene],
+    ) -> DensityChange:
+        """Gather the statistics of the step just taken, then densify / reset where ``events`` say.
 
-    def after_step(self, system: Any, step: int) -> dict[str, int]:
-        """Gather statistics of the step just taken (``step`` = steps done), then densify / reset
-        where the schedule says so. Returns what happened (empty when nothing)."""
-        if self.config.mode == "off":
-            return {}
-        # While the model holds the surfels' shape fixed (SystemConfig.shape_start_step) there is
-        # nothing to densify: ADC's clock starts when the shape is released.
-        step -= int(getattr(getattr(system, "config", None), "shape_start_step", 0) or 0)
-        if step < 0:
-            return {}
-        s = self.schedule
-        if step >= s.densify_until:
-            return {}
-        state = self._ensure_state(system)
-        render = getattr(system, "last_render", None) or {}
-        means2d = render.get("means2d")
-        if means2d is not None and means2d.grad is not None and render.get("n_canonical") == system.surfels.n:
-            accumulate(state, means2d.grad, render["visible"], render["canonical_index"], self.config.mode)
+        ``compose_all``: () -> G_multi of all active instances (for the screen radii of a
+        pruning step). Returns what changed.
+        """
+        change = DensityChange()
+        if not events.gather:
+            return change
+        device = surfels.params["means"].device
+        if state.grad_sum.shape[0] != surfels.n or state.grad_sum.device != device:
+            state.clear(surfels.n, device)  # N changed outside density control (a new geometry)
+        if _check_info(info, surfels.n):
+            accumulate(state, info.means2d.grad, info.visible, info.canonical_index, self.config.mode)
         elif not self._warned:
             # Without the positional gradient ADC can only prune; say so once rather than silently.
-            log.warning("adc: step %d has no means2d gradient of the current surfels to accumulate", step)
+            log.warning("adc: step %d has no means2d gradient of the current surfels to accumulate", events.step)
             self._warned = True
-        events: dict[str, int] = {}
-        if step > s.densify_from and step % s.densify_every == 0 and not s.paused(step):
-            # 3DGS: the world/screen size pruning starts after the first opacity reset.
-            events.update(densify_and_prune(system, state, self.config, prune_big=step > s.reset_every,
-                                            generator=self.generator))
-            log.debug("adc step %d: %s", step, events)
-        if step > 0 and step % s.reset_every == 0:
-            optim_ops.reset_opacity(system.surfels, system.surfel_optimizer(), self.config.reset_opacity)
+        if events.densify:
+            change.densification = densify_and_prune(
+                surfels, optimizer, state, self.config, extent, events.prune_big,
+                lambda: canonical_screen_radii(compose_all(), surfels.n, info.K))
+            log.debug("adc step %d: %s", events.step, change.densification)
+        if events.opacity_reset:
+            optim_ops.reset_opacity(surfels, optimizer, self.config.reset_opacity)
             state.resets += 1
-            events["opacity_reset"] = 1
-        return events
-
-    def state_dict(self) -> dict[str, Any]:
-        if self.state is None:
-            return {}
-        return {"grad_sum": self.state.grad_sum.cpu(), "count": self.state.count.cpu(),
-                "resets": self.state.resets, "densifications": self.state.densifications,
-                "generator": self.generator.get_state()}
-
-    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
-        if not state_dict:
-            return
-        self.state = DensityState(state_dict["grad_sum"], state_dict["count"], int(state_dict["resets"]),
-                                  int(state_dict["densifications"]))
-        self.generator.set_state(state_dict["generator"])
+            change.opacity_reset = True
+        return change
 
 
-def _log_metrics(system: Any, metrics: dict[str, float], step: int) -> None:
-    try:
-        logger = system.logger
-    except Exception:  # noqa: BLE001 - a module outside a Trainer has no logger
-        logger = None
-    if logger is not None:
-        logger.log_metrics(metrics, step=step)
-
-
-def density_config(cfg: Any, seed: int = 0) -> DensityConfig:
-    """A :class:`DensityConfig` from the ``callbacks.adc`` mapping (unknown keys are an error)."""
-    values = dict(cfg or {})
-    reject_unknown_keys("callbacks.adc", values, DensityConfig, also_allowed=("enabled",))
-    if values.pop("enabled", True) is False:
-        values["mode"] = "off"
-    values.setdefault("seed", seed)
-    return DensityConfig(**values)
-
-
-__all__ = ["DensityConfig", "DensityControl", "DensityState", "Schedule", "scaled_schedule", "accumulate",
-           "mean_gradient", "densify_and_prune", "screen_radii", "canonical_screen_radii", "density_config"]
+__all__ = ["DensityStrategy", "DensityState", "DensityChange", "Densification", "RenderInfo", "accumulate",
+           "mean_gradient", "densify_and_prune", "screen_radii", "canonical_screen_radii", "MODES"]

@@ -27,7 +27,9 @@ Cases (surfels of the canonical object, its GT mesh, the pose alignment the call
                                    [--cases a,b] [--run DIR] [--timeout S] [--baseline-timeout S]
                                    [--json out.json]
 
-Not part of the tests; 2 shared cores make absolute times noisy: compare the ratios.
+Not part of the tests; 2 shared cores make absolute times noisy: compare the ratios. The CPU
+column is the worker's process time (all its threads) over the evaluation: on busy cores it
+is closer than the wall time to what an idle machine takes for the single-threaded stages.
 """
 
 from __future__ import annotations
@@ -245,12 +247,12 @@ def worker(case_path: str, repeats: int) -> list[dict]:
         for _ in range(repeats):
             times.clear()
             results.clear()
-            started = time.perf_counter()
+            started, cpu_started = time.perf_counter(), time.process_time()
             out = evaluator(system, stage, alignment)
-            total = time.perf_counter() - started
+            total, cpu = time.perf_counter() - started, time.process_time() - cpu_started
             times["other"] = total - sum(times.values())
             last = results[-1]
-            rows.append(dict(seconds=dict(times), total=total, d_c=out.chamfer, vertices=out.vertices,
+            rows.append(dict(seconds=dict(times), total=total, cpu=cpu, d_c=out.chamfer, vertices=out.vertices,
                              icp_iterations=results[0].icp_iterations, icp_scale=float(results[0].sim3[0]) / alignment[0],
                              icp_rejected=len(results) > 1, est_to_gt=last.est_to_gt, gt_to_est=last.gt_to_est))
     return rows
@@ -288,25 +290,26 @@ def _alternate(case_path: Path, old_tree: Path, args: argparse.Namespace) -> tup
 def _median(rows: list[dict] | None, key: str) -> float:
     if not rows:
         return float("nan")
-    return float(np.median([r["seconds"].get(key, 0.0) if key != "total" else r["total"] for r in rows]))
+    return float(np.median([r[key] if key in ("total", "cpu") else r["seconds"].get(key, 0.0) for r in rows]))
 
 
 def _table(results: dict[str, dict[str, Any]], timeouts: dict[str, float]) -> str:
-    head = "| case | version | " + " | ".join(STAGES) + " | total | d_c | vertices | ICP it. |"
-    lines = [head, "|" + "---|" * (len(STAGES) + 6)]
+    head = "| case | version | " + " | ".join(STAGES) + " | total | CPU | d_c | vertices | ICP it. |"
+    lines = [head, "|" + "---|" * (len(STAGES) + 7)]
     for name, res in results.items():
         old, new = res["old"], res["new"]
         for label, rows in (("old", old), ("new", new)):
             if rows is None:
-                lines.append(f"| {name} | {label} | " + " | ".join("" for _ in STAGES) + f" | > {timeouts[label]:.0f} | | | |")
+                lines.append(f"| {name} | {label} | " + " | ".join("" for _ in STAGES) + f" | > {timeouts[label]:.0f} | | | | |")
                 continue
             cells = " | ".join(f"{_median(rows, s):.2f}" for s in STAGES)
-            lines.append(f"| {name} | {label} | {cells} | {_median(rows, 'total'):.2f} | {rows[0]['d_c']:.6g} | "
+            lines.append(f"| {name} | {label} | {cells} | {_median(rows, 'total'):.2f} | {_median(rows, 'cpu'):.2f} | "
+                         f"{rows[0]['d_c']:.6g} | "
                          f"{rows[0]['vertices']} | {rows[0]['icp_iterations']} |")
         ratio = " | ".join(f"{_median(old, s) / max(_median(new, s), 1e-9):.1f}x" if old else "" for s in STAGES)
-        total = _median(old, "total") / _median(new, "total") if old else float("nan")
+        total, cpu = ((_median(old, key) / _median(new, key) if old else float("nan")) for key in ("total", "cpu"))
         dc = (f"{new[0]['d_c'] / old[0]['d_c'] - 1:+.1e}" if old and old[0]["d_c"] and new[0]["d_c"] else "n/a")
-        lines.append(f"| {name} | old/new | {ratio} | {total:.1f}x | rel. {dc} | | |")
+        lines.append(f"| {name} | old/new | {ratio} | {total:.1f}x | {cpu:.1f}x | rel. {dc} | | |")
     return "\n".join(lines)
 
 

@@ -95,6 +95,7 @@ def chamfer_distance(
     trim: float = 0.1,
     max_icp_points: int = 20000,
     max_icp_iter: int = 100,
+    icp_tol: float = 1e-5,
     seed: int = 0,
 ) -> ChamferResult:
     """Chamfer distance d_c of a reconstructed mesh to the GT mesh, in GT units.
@@ -104,8 +105,17 @@ def chamfer_distance(
     ``pose_errors(...).alignment``; None: :func:`moment_init` when ``icp``, else the identity
     (the meshes are compared as given). icp: refine by similarity ICP (``with_scale=False``:
     rigid ICP; ``trim``: fraction of correspondences dropped per iteration; ICP uses at most
-    ``max_icp_points`` vertices, drawn with ``seed``, for at most ``max_icp_iter`` steps). See the module
-    docstring for how this relates to the paper's CloudCompare numbers.
+    ``max_icp_points`` vertices, drawn with ``seed``, for at most ``max_icp_iter`` steps, and stops
+    at a step below ``icp_tol``, see below). See the module docstring for how this relates to the
+    paper's CloudCompare numbers.
+
+    Why ``icp_tol`` = 1e-5 (a step's scale, rotation and translation, the last relative to the
+    source's RMS radius): once registered, the trimmed set of correspondences changes from step
+    to step and the steps stop shrinking. Measured on the hexagon nut's final mesh (142k
+    vertices): steps of 3.5e-2, 1.6e-3, 1.6e-4, 3.5e-5, 8.8e-6, then 3e-6 to 2e-5 for the 95
+    remaining steps of 100, while d_c moved by 1e-5 relative between 10 and 100 steps; the
+    former tolerance 1e-9 was never met and every evaluation ran all 100 steps. A registration
+    that is still sliding (the initial sphere against the die: steps of 1e-3) runs as before.
     """
     Ve, Fe = _vertices_faces(mesh_est)
     Vg, Fg = _vertices_faces(mesh_gt)
@@ -126,7 +136,7 @@ def chamfer_distance(
             reverse = reverse[np.random.default_rng(seed + 1).choice(len(reverse), max_icp_points, replace=False)]
         # The symmetric term keeps a free scale from collapsing the reconstruction onto a patch.
         res = icp_similarity(
-            src, gt_surface, init=(s, R, t), with_scale=with_scale, trim=trim, max_iter=max_icp_iter,
+            src, gt_surface, init=(s, R, t), with_scale=with_scale, trim=trim, max_iter=max_icp_iter, tol=icp_tol,
             reverse_points=reverse if with_scale else None, source_normals=src_normals,
         )
         s, R, t = res.scale, res.rotation, res.translation

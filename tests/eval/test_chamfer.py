@@ -161,6 +161,22 @@ def test_icp_recovers_known_similarity_other_tessellation() -> None:
     assert res.icp_converged and res.d_c < 0.03  # tessellation only (shape ~50 across)
 
 
+def test_icp_stops_where_trimmed_steps_stop_shrinking() -> None:
+    """A noisy estimate (1 % of the size across its normals) in another tessellation: once it is
+    registered, the trimmed correspondences switch from step to step and a tolerance of 1e-9 is
+    never met; the default 1e-5 stops there, and d_c is that of twice the steps to 1e-4."""
+    Vg, Fg = _blob(5)
+    Ve, Fe = _blob(5, seed=3)
+    normals = trimesh.Trimesh(Ve, Fe, process=False).vertex_normals
+    Ve = Ve + normals * np.random.default_rng(0).normal(scale=0.5, size=(len(Ve), 1))
+    est = (_to_est(Ve, _known_sim3()), Fe)
+    default = chamfer_distance(est, (Vg, Fg), max_icp_iter=40)
+    strict = chamfer_distance(est, (Vg, Fg), max_icp_iter=40, icp_tol=1e-9)
+    assert not strict.icp_converged  # the case is one whose steps stop shrinking
+    assert default.icp_converged and default.icp_iterations < 30
+    assert abs(default.d_c / strict.d_c - 1) < 1e-4
+
+
 def test_icp_with_partial_overlap_and_outliers() -> None:
     V, F = _blob(3)
     gt = TriangleSurface(V, F)

@@ -16,8 +16,8 @@ Cases (surfels of the canonical object, its GT mesh, the pose alignment the call
   and bushing, from the alignment of noisy initial poses (demo: the one measured in the demo run).
 * ``die640-final``, ``metal-final``: 16 500 / 20 000 surfels sampled on the GT surface with
   noise, tilt and 0.3 % floaters (a fitted object's surfels; the floaters leave scraps).
-* ``bushing-far``: a ~300k-vertex estimate (die-shaped surfels) against the bushing's 2048-vertex
-  GT of few large triangles, 0.3 radii off: the case that ran for more than 12 minutes.
+* ``bushing-far``: a ~130k-vertex estimate (die-shaped surfels) against the bushing's
+  2048-vertex GT of few large triangles, 0.3 radii off: the case that ran for more than 12 minutes.
 * ``--run DIR``: the final surfels of a finished run (canonical.ply), its scene's GT mesh and
   the alignment of its poses.json (e.g. ``python -m moomins.train +experiment=demo``); and the
   same surfels against the bushing, 0.3 radii off (``run:DIR@bushing``: a real ~300k-vertex mesh

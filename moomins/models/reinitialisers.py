@@ -19,7 +19,7 @@ import logging
 import torch
 
 from moomins.configs.model import SurfelConfig
-from moomins.init.hull import carve_visual_hull, surfels_on_mesh
+from moomins.init.priors.visual_hull import carve_visual_hull, surfels_on_mesh
 from moomins.models.initialisers import frames_with_normal, point_cloud_surfels, project_albedo
 from moomins.models.optim_ops import replace_all
 from moomins.models.poses import InstancePoses

@@ -14,6 +14,7 @@ from moomins.models.illumination.cubemap import (
     build_mip_pyramid,
     direction_to_face_uv,
     face_uv_to_direction,
+    padded_pyramid,
     seam_padding_index,
     texel_centre_directions,
 )
@@ -26,7 +27,8 @@ from moomins.models.illumination.voronoi import (
     cell_of_direction,
     kappa_from_roughness,
     soft_voronoi_all_sites,
-    soft_voronoi_gathered,
+    blended_soft_voronoi,
+    unit_sites_component_major,
 )
 
 
@@ -175,6 +177,21 @@ def test_far_field_gradcheck_float64() -> None:
     assert torch.autograd.gradcheck(lambda d, r: far(d, r), (dirs, rough))
 
 
+def test_padded_pyramid_is_every_level_seam_padded_and_gradchecks() -> None:
+    cubemap = torch.rand(6, 8, 8, dtype=torch.float64, requires_grad=True)
+    flat = padded_pyramid(cubemap)
+    start = 0
+    for level in build_mip_pyramid(cubemap.detach()):
+        size = level.shape[-1]
+        padded = flat[start:start + 6 * (size + 2) ** 2].view(6, size + 2, size + 2)
+        # every padded texel is the mean of the three texels seam_padding_index names
+        expected = level.reshape(-1)[seam_padding_index(size)].mean(-1)
+        torch.testing.assert_close(padded, expected)
+        start += padded.numel()
+    assert start == flat.numel()
+    assert torch.autograd.gradcheck(padded_pyramid, (cubemap,))
+
+
 def test_face_size_must_be_a_power_of_two() -> None:
     with pytest.raises(ConfigError):
         FarField(face_size=48)
@@ -240,7 +257,7 @@ def test_lookup_matches_all_sites_softmax_at_high_kappa(sites_per_cell, roughnes
     assert float(err.mean()) < mean_err
 
 
-def test_soft_voronoi_gathered_matches_autograd_reference_and_gradchecks() -> None:
+def test_blended_soft_voronoi_matches_autograd_reference_and_gradchecks() -> None:
     torch.manual_seed(1)
     m, k, b, n = 30, 4, 3, 5
     sites = F.normalize(torch.randn(m, 3, dtype=torch.float64), dim=-1).T.contiguous().requires_grad_(True)
@@ -248,12 +265,32 @@ def test_soft_voronoi_gathered_matches_autograd_reference_and_gradchecks() -> No
     flat = torch.randint(0, m, (k, b, n))
     dirs = F.normalize(torch.randn(n, 3, dtype=torch.float64), dim=-1).T.contiguous().requires_grad_(True)
     kappa = (torch.rand(n, dtype=torch.float64) * 20).requires_grad_(True)
-    out = soft_voronoi_gathered(sites, colours, flat, dirs, kappa)
+    weights = torch.rand(b, n, dtype=torch.float64, requires_grad=True)
+    out = blended_soft_voronoi(sites, colours, flat, dirs, kappa, weights)
     s = sites.T[flat]  # (k, b, n, 3)
     logits = kappa * (s * dirs.T).sum(-1)
-    ref = (torch.softmax(logits, dim=0) * colours[flat]).sum(0)
+    ref = (weights * (torch.softmax(logits, dim=0) * colours[flat]).sum(0)).sum(0)
     torch.testing.assert_close(out, ref)
-    assert torch.autograd.gradcheck(soft_voronoi_gathered, (sites, colours, flat, dirs, kappa))
+    upstream = torch.rand(n, dtype=torch.float64)
+    mine = torch.autograd.grad(out, (sites, colours, dirs, kappa, weights), upstream)
+    expected = torch.autograd.grad(ref, (sites, colours, dirs, kappa, weights), upstream)
+    for a, e in zip(mine, expected):
+        torch.testing.assert_close(a, e)
+    assert torch.autograd.gradcheck(blended_soft_voronoi, (sites, colours, flat, dirs, kappa, weights))
+
+
+def test_unit_sites_are_f_normalize_component_major_and_gradcheck() -> None:
+    torch.manual_seed(3)
+    sites = torch.randn(4, 7, 3, dtype=torch.float64, requires_grad=True)
+    unit = unit_sites_component_major(sites)
+    reference = F.normalize(sites, dim=-1).reshape(-1, 3).T
+    torch.testing.assert_close(unit, reference)
+    upstream = torch.rand(3, 28, dtype=torch.float64)
+    torch.testing.assert_close(torch.autograd.grad(unit, sites, upstream)[0],
+                               torch.autograd.grad(reference, sites, upstream)[0])
+    assert torch.autograd.gradcheck(unit_sites_component_major, (sites,))
+    single = torch.randn(2, 5, 3)
+    torch.testing.assert_close(unit_sites_component_major(single), F.normalize(single, dim=-1).reshape(-1, 3).T)
 
 
 # ----------------------------------------------------------------------------- probe blending
@@ -449,3 +486,16 @@ def test_moving_the_probes_rebuilds_the_search_grid() -> None:
     near.positions.copy_(torch.rand(30, 3) + 5.0)  # moved in place, behind the grid's back
     idx, _ = near.nearest_probes(pts)
     assert torch.equal(idx.T, brute_force_nearest(pts, near.positions, 8))
+
+
+def test_sites_are_held_component_major_with_gradients_in_that_layout() -> None:
+    """The fused Adam reads a parameter and its gradient as flat memory: both share one layout."""
+    near = NearField(num_probes=3, num_sites=16, lookup_resolution=2)
+    near.reset_positions(torch.zeros(3), torch.ones(3), torch.Generator().manual_seed(0))
+    assert near.sites.shape == (3, 16, 3) and near.sites.permute(2, 0, 1).is_contiguous()
+    c, a = near(torch.rand(20, 3), random_dirs(20), torch.rand(20, 1))
+    (c.sum() + a.sum()).backward()
+    assert near.sites.grad.stride() == near.sites.stride()
+    restored = NearField(num_probes=3, num_sites=16, lookup_resolution=2)
+    restored.load_state_dict({k: v.contiguous() for k, v in near.state_dict().items()})
+    assert torch.equal(restored.sites, near.sites) and restored.sites.stride() == near.sites.stride()

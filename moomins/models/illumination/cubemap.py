@@ -129,34 +129,86 @@ def seam_padding_index(size: int) -> Tensor:
 
 
 @functools.lru_cache(maxsize=16)
-def _padding_gathers(size: int) -> tuple[Tensor, Tensor, Tensor]:
-    """:func:`seam_padding_index` as one gather plus a fix of the 24 corners (fast to differentiate)."""
+def _border_gathers(size: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`seam_padding_index` as the border of a padded level (its interior is the level itself):
+    the flat padded positions of the edge texels and their sources, and the 24 corners and their
+    three sources each."""
     index = seam_padding_index(size)
     padded = size + 2
     last = padded - 1
     face = torch.arange(6)[:, None]
     corner_rc = torch.tensor([0, last, last * padded, last * padded + last])[None, :]
     corners = (face * padded * padded + corner_rc).reshape(-1)
+    edge = torch.ones(6, padded, padded, dtype=torch.bool)
+    edge[:, 1:-1, 1:-1] = False
+    edge.view(-1)[corners] = False
+    edges = torch.nonzero(edge.reshape(-1)).squeeze(1)
     flat = index.reshape(-1, 3)
-    return flat[:, 0].contiguous(), corners, flat[corners].contiguous()
+    return edges, flat[edges, 0].contiguous(), corners, flat[corners].contiguous()
 
 
-def pad_faces(level: Tensor) -> Tensor:
-    """A (6, S, S) level padded from its neighbouring faces to (6, S+2, S+2) (see :func:`seam_padding_index`)."""
-    size = level.shape[-1]
-    main, corners, sources = (t.to(level.device) for t in _padding_gathers(size))
-    flat = level.reshape(-1)
-    padded = flat.index_select(0, main)
-    corner_values = flat.index_select(0, sources.reshape(-1)).view(-1, 3).mean(-1)
-    return padded.index_put((corners,), corner_values).view(6, size + 2, size + 2)
+def _level_sizes(face_size: int) -> list[int]:
+    """The face sizes of the mip levels of a cubemap of ``face_size`` texels per side, down to 1."""
+    return [face_size >> level for level in range(int(math.log2(face_size)) + 1)]
 
 
-def _bilinear(flat: Tensor, offsets: Tensor, sizes: Tensor, level: Tensor, face: Tensor, uv: Tensor) -> Tensor:
-    """Bilinear lookup of (face, uv) at a per-sample mip level in seam-padded faces.
+class _PaddedPyramid(torch.autograd.Function):
+    """Every mip level of a (6, S, S) cubemap (2x2 means, :func:`build_mip_pyramid`), each padded from
+    its neighbouring faces (:func:`seam_padding_index`), one after the other in one flat buffer.
 
-    flat holds every level's padded (6, S_l + 2, S_l + 2) texels one after the other; offsets (L,)
-    and sizes (L,) (the unpadded S_l) locate level l. Returns (n,).
+    Written out with its adjoint because the padded pyramid is rebuilt on every shaded step: as
+    gathers of every padded texel, autograd scattered each level's gradient back through an
+    index_add over all of them; here the interior is a plain copy each way and only the border
+    texels are gathered and scattered.
     """
+
+    @staticmethod
+    def forward(ctx, cubemap: Tensor) -> Tensor:  # type: ignore[override]
+        levels = build_mip_pyramid(cubemap)
+        sizes = [level.shape[-1] for level in levels]
+        flat = cubemap.new_empty(sum(6 * (size + 2) ** 2 for size in sizes))
+        start = 0
+        for level, size in zip(levels, sizes):
+            count = 6 * (size + 2) ** 2
+            padded = flat[start:start + count]
+            padded.view(6, size + 2, size + 2)[:, 1:-1, 1:-1] = level
+            edges, sources, corners, corner_sources = (t.to(flat.device) for t in _border_gathers(size))
+            texels = level.reshape(-1)
+            padded[edges] = texels[sources]
+            padded[corners] = texels[corner_sources.reshape(-1)].view(-1, 3).mean(-1)
+            start += count
+        ctx.sizes = sizes
+        return flat
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:  # type: ignore[override]
+        starts, start = [], 0
+        for size in ctx.sizes:
+            starts.append(start)
+            start += 6 * (size + 2) ** 2
+        coarser = None
+        for size, start in reversed(list(zip(ctx.sizes, starts))):
+            padded = grad[start:start + 6 * (size + 2) ** 2]
+            level = padded.view(6, size + 2, size + 2)[:, 1:-1, 1:-1].clone()
+            edges, sources, corners, corner_sources = (t.to(grad.device) for t in _border_gathers(size))
+            texels = level.view(-1)
+            texels.index_add_(0, sources, padded[edges])
+            texels.index_add_(0, corner_sources.reshape(-1), (padded[corners] / 3.0).repeat_interleave(3))
+            if coarser is not None:  # the 2x2 mean: each of the four texels gets a quarter
+                level += 0.25 * coarser.repeat_interleave(2, dim=1).repeat_interleave(2, dim=2)
+            coarser = level
+        return coarser
+
+
+def padded_pyramid(cubemap: Tensor) -> Tensor:
+    """The seam-padded mip levels of ``cubemap`` (6, S, S) in one flat buffer (see :class:`_PaddedPyramid`)."""
+    return _PaddedPyramid.apply(cubemap)
+
+
+def _bilinear_taps(offsets: Tensor, sizes: Tensor, level: Tensor, face: Tensor,
+                   uv: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The four texels (4, n) of a bilinear lookup of (face, uv) at a per-sample mip level in the flat
+    padded pyramid (offsets (L,) and unpadded sizes (L,) locate level l), and the weights fx, fy (n,)."""
     size = sizes[level]
     size_f = size.to(uv.dtype)
     padded = size + 2
@@ -166,14 +218,14 @@ def _bilinear(flat: Tensor, offsets: Tensor, sizes: Tensor, level: Tensor, face:
     y = ((uv[:, 1] + 1.0) * size_f - 1.0) * 0.5 + 1.0
     x0 = torch.minimum(x.detach().floor().long().clamp_min(0), size)
     y0 = torch.minimum(y.detach().floor().long().clamp_min(0), size)
-    fx = x - x0.to(uv.dtype)
-    fy = y - y0.to(uv.dtype)
     base = offsets[level] + face * padded * padded + y0 * padded + x0
-    # index_select rather than flat[...]: its backward is a fast index_add.
-    t00, t01 = flat.index_select(0, base), flat.index_select(0, base + 1)
-    t10, t11 = flat.index_select(0, base + padded), flat.index_select(0, base + padded + 1)
-    top = t00 + fx * (t01 - t00)
-    bottom = t10 + fx * (t11 - t10)
+    return torch.stack([base, base + 1, base + padded, base + padded + 1]), x - x0.to(uv.dtype), y - y0.to(uv.dtype)
+
+
+def _lerp_taps(taps: Tensor, fx: Tensor, fy: Tensor) -> Tensor:
+    """Bilinear interpolation (n,) of the four texel values (4, n) of :func:`_bilinear_taps`."""
+    top = taps[0] + fx * (taps[1] - taps[0])
+    bottom = taps[2] + fx * (taps[3] - taps[2])
     return top + fy * (bottom - top)
 
 
@@ -199,11 +251,9 @@ class FarField(nn.Module):
 
     def forward(self, directions: Tensor, roughness: Tensor) -> Tensor:
         """c_far along unit directions (n, 3) for roughness (n, 1) in [0, 1]; returns (n, 1)."""
-        levels = build_mip_pyramid(self.cubemap)
-        device = self.cubemap.device
         # One flat buffer of every seam-padded level: a single gather serves any (face, level).
-        flat = torch.cat([pad_faces(lvl).reshape(-1) for lvl in levels])
-        sizes = torch.tensor([lvl.shape[-1] for lvl in levels], device=device)
+        flat = padded_pyramid(self.cubemap)
+        sizes = torch.tensor(_level_sizes(self.face_size), device=self.cubemap.device)
         padded_texels = 6 * (sizes + 2) ** 2
         offsets = torch.cumsum(padded_texels, 0) - padded_texels
         face, uv = direction_to_face_uv(directions)
@@ -211,6 +261,9 @@ class FarField(nn.Module):
         lo = level.detach().floor().long().clamp(0, self.num_levels - 1)
         hi = (lo + 1).clamp(max=self.num_levels - 1)  # the last level blends with itself
         t = level - lo.to(level.dtype)
-        c_lo = _bilinear(flat, offsets, sizes, lo, face, uv)
-        c_hi = _bilinear(flat, offsets, sizes, hi, face, uv)
+        index_lo, fx_lo, fy_lo = _bilinear_taps(offsets, sizes, lo, face, uv)
+        index_hi, fx_hi, fy_hi = _bilinear_taps(offsets, sizes, hi, face, uv)
+        # All eight texels in one gather: its backward is one scatter into the flat buffer.
+        taps = flat.index_select(0, torch.cat([index_lo, index_hi]).reshape(-1)).view(8, -1)
+        c_lo, c_hi = _lerp_taps(taps[:4], fx_lo, fy_lo), _lerp_taps(taps[4:], fx_hi, fy_hi)
         return (c_lo + t * (c_hi - c_lo))[:, None]

@@ -27,7 +27,6 @@ from __future__ import annotations
 from typing import Optional
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from moomins.errors import ConfigError
@@ -35,10 +34,11 @@ from moomins.geometry import fibonacci_sphere
 from moomins.models.illumination.nearest import NearestProbeGrid
 from moomins.models.illumination.voronoi import (
     KAPPA_TABLE,
+    blended_soft_voronoi,
     build_site_lookup,
     cell_of_direction,
     kappa_from_roughness,
-    soft_voronoi_gathered,
+    unit_sites_component_major,
 )
 
 _WEIGHT_SUM_MIN = 1e-6  # below this the Wendland weights are degenerate (all q = 1)
@@ -105,7 +105,10 @@ class NearField(nn.Module):
         self.refresh_every = int(refresh_every)
         self.refresh_angle = float(refresh_angle)
         sites = fibonacci_sphere(num_sites, phase=0.0)[None].repeat(num_probes, 1, 1)
-        self.sites = nn.Parameter(sites)
+        # (V, K, 3) held component-major in memory (x of every site, then y, then z): shading
+        # reads the coordinates as three planes, and transposing them costs more than the rest of
+        # the sites' normalisation (measured); Adam and checkpoints see the same (V, K, 3) values.
+        self.sites = nn.Parameter(sites.permute(2, 0, 1).contiguous().permute(1, 2, 0))
         self.colours = nn.Parameter(torch.full((num_probes, num_sites), float(init_colour)))
         self.blend_logits = nn.Parameter(torch.full((num_probes,), float(init_blend_logit)))
         self.register_buffer("positions", torch.rand(num_probes, 3) * 2.0 - 1.0)
@@ -134,8 +137,8 @@ class NearField(nn.Module):
         self.positions.copy_(lo + u.to(lo.device) * (hi - lo))
 
     def unit_sites(self) -> Tensor:
-        """The site directions normalised to the unit sphere (V, K, 3)."""
-        return F.normalize(self.sites, dim=-1)
+        """The site directions normalised to the unit sphere (V, K, 3), exactly as shading reads them."""
+        return unit_sites_component_major(self.sites).T.reshape(self.sites.shape)
 
     @torch.no_grad()
     def refresh_lookup(self, force: bool = False) -> int:
@@ -230,8 +233,7 @@ class NearField(nn.Module):
         row = (idx * self.lookup.shape[1] + cell[None, :]) * k
         slot = torch.arange(k, device=idx.device)[:, None, None]
         flat = self.lookup.reshape(-1).index_select(0, (row[None] + slot).reshape(-1)).view(k, used, n)
-        sites_xyz = self.unit_sites().reshape(-1, 3).T.contiguous()
         kappa = kappa_from_roughness(roughness.reshape(-1), self.kappa_table.to(directions.dtype))
-        per_probe = soft_voronoi_gathered(sites_xyz, self.colours.reshape(-1), flat, directions.T.contiguous(), kappa)
-        c_near = (weights * per_probe).sum(0)
+        c_near = blended_soft_voronoi(unit_sites_component_major(self.sites), self.colours.reshape(-1), flat,
+                                      directions.T.contiguous(), kappa, weights)
         return c_near[:, None], a_bar[:, None]

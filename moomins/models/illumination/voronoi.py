@@ -88,17 +88,25 @@ def build_site_lookup(sites: Tensor, resolution: int, sites_per_cell: int, chunk
     return table
 
 
-class _SoftVoronoiGathered(torch.autograd.Function):
-    """Soft Voronoi values of gathered candidate sites with a hand-written backward.
+def _scatter_sum(values: Tensor, index: Tensor, size: int) -> Tensor:
+    """(size,) sums of ``values`` by ``index`` (both flat, index int64): the gradient of a gather.
+    ``scatter_add_`` adds in index order on the CPU (deterministic) and was measured 1.5x faster
+    than ``index_add_`` on these half-million-entry scatters."""
+    return values.new_zeros(size).scatter_add_(0, index, values)
 
-    The same function as ``softmax(kappa * <s, w>) . c`` over the leading axis, written with
-    in-place operations and a recomputing backward: autograd's version of these few lines makes
-    about twice as many passes over the (k, B, n) candidates, and those passes are the cost of
-    near-field shading on a CPU.
+
+class _BlendedSoftVoronoi(torch.autograd.Function):
+    """sum_b w_b SV_b(w) over gathered candidate sites, with a hand-written backward.
+
+    The same function as ``(weights * (softmax(kappa * <s, w>) . c)).sum(0)`` (softmax over the
+    leading axis of the (k, B, n) candidates), written with in-place operations and a backward
+    that reuses the forward's arrays: autograd's version of these few lines makes about twice as
+    many passes over the candidates, and those passes are the cost of near-field shading on a CPU.
     """
 
     @staticmethod
-    def forward(ctx, sites_xyz: Tensor, colours: Tensor, flat: Tensor, dirs: Tensor, kappa: Tensor) -> Tensor:
+    def forward(ctx, sites_xyz: Tensor, colours: Tensor, flat: Tensor, dirs: Tensor, kappa: Tensor,  # type: ignore[override]
+                weights: Tensor) -> Tensor:
         k, b, n = flat.shape
         index = flat.reshape(-1)
         # Component-major gathers: three 1-D gathers are several times faster than one of rows.
@@ -111,22 +119,25 @@ class _SoftVoronoiGathered(torch.autograd.Function):
         p.exp_()
         p /= p.sum(dim=0, keepdim=True)
         col = colours.index_select(0, index).view(k, b, n)
-        value = (p * col).sum(dim=0)
-        ctx.save_for_backward(flat, dirs, kappa, dot, p, col, value, *s)
+        per_probe = (p * col).sum(dim=0)
+        ctx.save_for_backward(flat, dirs, kappa, weights, dot, p, col, per_probe, *s)
         ctx.num_sites = sites_xyz.shape[1]
-        return value
+        return (weights * per_probe).sum(dim=0)
 
     @staticmethod
-    def backward(ctx, grad: Tensor):
-        flat, dirs, kappa, dot, p, col, value, *s = ctx.saved_tensors
-        need_sites, need_colours, _, need_dirs, need_kappa = ctx.needs_input_grad
-        index = flat.reshape(-1)
-        grad_sites = grad_colours = grad_dirs = grad_kappa = None
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        flat, dirs, kappa, weights, dot, p, col, per_probe, *s = ctx.saved_tensors
+        need_sites, need_colours, _, need_dirs, need_kappa, need_weights = ctx.needs_input_grad
+        index = flat.reshape(-1).long()
+        grad_sites = grad_colours = grad_dirs = grad_kappa = grad_weights = None
+        if need_weights:
+            grad_weights = per_probe * grad
+        # d out / d logit_m = w_b p_m (c_m - SV_b) for the candidates m of probe b
+        p_w = p * (weights * grad)
         if need_colours:
-            grad_colours = dot.new_zeros(ctx.num_sites).index_add_(0, index, (p * grad).reshape(-1))
+            grad_colours = _scatter_sum(p_w.reshape(-1), index, ctx.num_sites)
         if need_sites or need_dirs or need_kappa:
-            # d value / d logit_m = p_m (c_m - value)
-            grad_logits = (col - value).mul_(p).mul_(grad)
+            grad_logits = (col - per_probe).mul_(p_w)
             if need_kappa:
                 grad_kappa = (grad_logits * dot).sum(dim=(0, 1))
             grad_dot = grad_logits.mul_(kappa)
@@ -134,13 +145,13 @@ class _SoftVoronoiGathered(torch.autograd.Function):
                 grad_dirs = torch.stack([(grad_dot * s[c]).sum(dim=(0, 1)) for c in range(3)])
             if need_sites:
                 grad_sites = torch.stack(
-                    [dot.new_zeros(ctx.num_sites).index_add_(0, index, (grad_dot * dirs[c]).reshape(-1)) for c in range(3)]
-                )
-        return grad_sites, grad_colours, None, grad_dirs, grad_kappa
+                    [_scatter_sum((grad_dot * dirs[c]).reshape(-1), index, ctx.num_sites) for c in range(3)])
+        return grad_sites, grad_colours, None, grad_dirs, grad_kappa, grad_weights
 
 
-def soft_voronoi_gathered(sites_xyz: Tensor, colours: Tensor, flat: Tensor, dirs: Tensor, kappa: Tensor) -> Tensor:
-    """Soft Voronoi values over gathered candidate sites, one per (probe, pixel).
+def blended_soft_voronoi(sites_xyz: Tensor, colours: Tensor, flat: Tensor, dirs: Tensor, kappa: Tensor,
+                         weights: Tensor) -> Tensor:
+    """Soft Voronoi values over gathered candidate sites, one per (probe, pixel), blended over the probes.
 
     Args:
         sites_xyz: (3, M) unit site directions of all probes, component-major (M = V * K).
@@ -148,8 +159,40 @@ def soft_voronoi_gathered(sites_xyz: Tensor, colours: Tensor, flat: Tensor, dirs
         flat: (k, B, n) int32 or int64 indices into M: the k candidate sites of each probe and pixel.
         dirs: (3, n) unit directions w, component-major.
         kappa: (n,) softmax sharpness.
+        weights: (B, n) each probe's blend weight at each pixel.
 
     Returns:
-        (B, n): sum_m softmax_m(kappa <s_m, w>) c_m over the k candidates (softmax over axis 0).
+        (n,): sum_b weights_b sum_m softmax_m(kappa <s_m, w>) c_m over probe b's k candidates.
     """
-    return _SoftVoronoiGathered.apply(sites_xyz, colours, flat, dirs, kappa)
+    return _BlendedSoftVoronoi.apply(sites_xyz, colours, flat, dirs, kappa, weights)
+
+
+class _UnitSites(torch.autograd.Function):
+    """The site directions normalised to the unit sphere (F.normalize), component-major: the (3, M)
+    planes that the candidate gathers read. The sites are held component-major in memory
+    (:class:`~moomins.models.illumination.probes.NearField`), so this is a few passes over three
+    contiguous planes each way, where F.normalize and a transpose made about three times as many."""
+
+    @staticmethod
+    def forward(ctx, sites: Tensor) -> Tensor:  # type: ignore[override]
+        x, y, z = planes = sites.permute(2, 0, 1).reshape(3, -1)
+        # F.normalize: x / max(|x|, 1e-12)
+        norm = (x * x).addcmul_(y, y).addcmul_(z, z).sqrt_().clamp_min_(1e-12)
+        unit = planes / norm
+        ctx.save_for_backward(unit, norm)
+        ctx.shape = sites.shape
+        return unit
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):  # type: ignore[override]
+        unit, norm = ctx.saved_tensors
+        # d(x / |x|) = (g - u <u, g>) / |x|
+        along = (unit[0] * grad[0]).addcmul_(unit[1], grad[1]).addcmul_(unit[2], grad[2])
+        grad_planes = (grad - unit * along).div_(norm)
+        v, k, _ = ctx.shape
+        return grad_planes.view(3, v, k).permute(1, 2, 0)
+
+
+def unit_sites_component_major(sites: Tensor) -> Tensor:
+    """(3, V * K): the sites (V, K, 3) normalised to unit length (F.normalize), component-major."""
+    return _UnitSites.apply(sites)

@@ -216,6 +216,27 @@ def reset_pose(poses: InstancePoses, optimizer: Optional[torch.optim.Optimizer],
                 entry[j] = 0.0
 
 
+def match_state_layouts(optimizer: torch.optim.Optimizer) -> int:
+    """Give every per-element state tensor (Adam's moments) its parameter's memory layout; returns how
+    many were copied.
+
+    The fused Adam of the system reads a parameter, its gradient and its moments as flat memory,
+    element by element, so they must share the parameter's strides (autograd gives gradients that
+    layout). A parameter held permuted (the light probes' sites) gets moments of its layout when
+    Adam creates them, but a checkpoint written with another layout brings its own: call this once
+    the optimizer state is restored.
+    """
+    copied = 0
+    for group in optimizer.param_groups:
+        for param in group["params"]:
+            state = optimizer.state.get(param, {})
+            for key, value in state.items():
+                if torch.is_tensor(value) and value.shape == param.shape and value.stride() != param.stride():
+                    state[key] = torch.empty_like(param, dtype=value.dtype).copy_(value)
+                    copied += 1
+    return copied
+
+
 def check_aligned(surfels: CanonicalSurfels, optimizer: torch.optim.Optimizer) -> None:
     """Raise if any surfel group does not hold its parameter or a moment's shape differs from it."""
     for name in PARAMETER_NAMES:
@@ -229,4 +250,4 @@ def check_aligned(surfels: CanonicalSurfels, optimizer: torch.optim.Optimizer) -
 
 
 __all__ = ["duplicate", "split", "remove", "reset_opacity", "replace_all", "remove_instances", "reset_pose",
-           "check_aligned", "parameter_group", "SPLIT_CHILDREN", "SPLIT_SCALE_DIVISOR"]
+           "check_aligned", "match_state_layouts", "parameter_group", "SPLIT_CHILDREN", "SPLIT_SCALE_DIVISOR"]

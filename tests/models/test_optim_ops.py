@@ -56,3 +56,38 @@ def test_reset_pose_without_an_optimizer_and_remove_instances() -> None:
     assert torch.allclose(R[0], torch.eye(3), atol=1e-6) and torch.equal(R[1:], R0[1:]) and torch.equal(t[1:], t0[1:])
     optim_ops.remove_instances(poses, [1])
     assert poses.active.tolist() == [True, False, True]
+
+
+def test_fused_adam_equals_the_loop_adam_and_repeats_bit_for_bit() -> None:
+    """The system's Adam is the fused one: deterministic, and the loop implementation to rounding,
+    also for a parameter held in a permuted layout (the light probes' sites) and after surfel
+    surgery replaced a parameter and its moments."""
+    from moomins.models.surfels import CanonicalSurfels
+
+    def run(fused: bool) -> list[torch.Tensor]:
+        g = torch.Generator().manual_seed(0)
+        surfels = CanonicalSurfels(torch.randn(50, 3, generator=g), torch.randn(50, 4, generator=g),
+                                   torch.randn(50, 2, generator=g), torch.randn(50, generator=g),
+                                   torch.rand(50, 3, generator=g), torch.randn(50, 1, generator=g))
+        sites = torch.nn.Parameter(torch.randn(3, 4, 6, generator=g).permute(1, 2, 0))
+        groups = [{"name": n, "params": [p], "lr": 1e-3 * (i + 1)} for i, (n, p) in enumerate(surfels.params.items())]
+        optimizer = torch.optim.Adam(groups + [{"name": "sites", "params": [sites], "lr": 2e-3}], eps=1e-15,
+                                     fused=fused)
+        for step in range(12):
+            for p in [*surfels.params.values(), sites]:
+                # in the parameter's layout, as autograd gives gradients
+                p.grad = torch.empty_like(p).copy_(torch.randn(p.shape, generator=g))
+            optimizer.step()
+            if step == 5:
+                optim_ops.split(surfels, optimizer, torch.arange(surfels.n) % 7 == 0, generator=g)
+            if step == 8:  # moments restored from a checkpoint in another layout
+                state = optimizer.state[sites]
+                state["exp_avg"] = state["exp_avg"].contiguous()
+                assert optim_ops.match_state_layouts(optimizer) == 1
+                assert state["exp_avg"].stride() == sites.stride()
+        return [p.detach().clone() for p in [*surfels.params.values(), sites]]
+
+    fused, again, loop = run(True), run(True), run(False)
+    for a, b, c in zip(fused, again, loop):
+        assert torch.equal(a, b)
+        torch.testing.assert_close(a, c, rtol=1e-5, atol=1e-6)

@@ -140,7 +140,7 @@ def build_callbacks(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path,
                                       mesh_source=mesh_evaluator, log_mesh=images.log_mesh))
     # Lightning refuses a progress bar callback when the trainer's bar is disabled.
     if config.progress_bar and bool(cfg.trainer.enable_progress_bar):
-        callbacks.append(MooMInsProgressBar(evaluation))
+        callbacks.append(MooMInsProgressBar(evaluation, refresh_rate=int(cfg.trainer.log_every_n_steps)))
     return callbacks
 
 

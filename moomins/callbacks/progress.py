@@ -15,10 +15,12 @@ class MooMInsProgressBar(TQDMProgressBar):
 
     Args:
         evaluation: the run's evaluation callback (its latest MRE is shown); None: no MRE.
+        refresh_rate: redraw every this many steps (the run's ``trainer.log_every_n_steps``: the
+            loss shown changes only on the steps that log it).
     """
 
-    def __init__(self, evaluation: Optional[EvaluationCallback] = None) -> None:
-        super().__init__()
+    def __init__(self, evaluation: Optional[EvaluationCallback] = None, refresh_rate: int = 1) -> None:
+        super().__init__(refresh_rate=max(1, int(refresh_rate)))
         self.evaluation = evaluation
 
     def get_metrics(self, trainer: L.Trainer, pl_module: L.LightningModule) -> dict[str, Any]:

@@ -166,14 +166,22 @@ class MooMInsSystem(L.LightningModule):
         optimizer.zero_grad(set_to_none=True)
         self.manual_backward(loss)
         optimizer.step()
-        self.log("loss/total", loss.detach(), prog_bar=True)
-        for name, value in weighted.items():
-            self.log(f"loss/{name}", value.detach())
-        self.log("surfels", float(self.surfels.n), prog_bar=True)
-        self.log("blur_px", phase.blur_px)
-        self.log("instances_active", float(self.poses.active.sum()))
+        if self.logs_at(step):
+            self.log_dict({"loss/total": loss.detach(), "surfels": float(self.surfels.n)}, prog_bar=True)
+            self.log_dict({**{f"loss/{name}": value.detach() for name, value in weighted.items()},
+                           "blur_px": phase.blur_px, "instances_active": float(self.poses.active.sum())})
         self.after_update(self.schedule.events(step + 1), rendered)
         return loss.detach()
+
+    def logs_at(self, step: int) -> bool:
+        """Whether training step ``step`` logs its scalars: on the steps whose values the Trainer
+        writes (every ``log_every_n_steps``, and the last); Lightning's ``self.log`` was ~3 % of a
+        step, and the values of the other steps were collected only to be dropped."""
+        trainer = self._trainer
+        if trainer is None:
+            return True
+        every = int(trainer.log_every_n_steps)
+        return every > 0 and ((step + 1) % every == 0 or step + 1 >= int(trainer.max_steps))
 
     def loss(self, rendered: Rendering, targets: MaskedTargets, phase: Phase) -> tuple[Tensor, dict[str, Tensor]]:
         """L of Eq. "Final Loss" for one step, and its weighted terms (0 while a term is off)."""

@@ -7,7 +7,7 @@ import itertools
 import pytest
 import torch
 
-from moomins.masking import aggregate_masks, masked_reference, masked_render
+from moomins.masking import InstanceMaskBits, aggregate_masks, masked_reference, masked_render
 
 
 def random_masks(j: int = 4, h: int = 6, w: int = 7) -> tuple[torch.Tensor, torch.Tensor]:
@@ -31,6 +31,20 @@ def test_aggregate_masks_against_brute_force() -> None:
         assert out["m_diff_kept"][y, x] == float(a_kept and not v_kept)
         assert out["m_v_drop"][y, x] == float(v_drop)
     assert all(m.dtype == torch.float32 and m.shape == (h, w) for m in out.values())
+
+
+def test_packed_masks_aggregate_as_the_masks_do_across_words() -> None:
+    g = torch.Generator().manual_seed(5)
+    visible = torch.rand(70, 9, 11, generator=g) < 0.1  # 70 instances: two words of 63 bits
+    amodal = visible | (torch.rand(70, 9, 11, generator=g) < 0.1)
+    bits = InstanceMaskBits.of(visible, amodal)
+    assert bits.visible.shape == (2, 9, 11) and bits.count == 70
+    for kept in (torch.rand(70, generator=g) < 0.5, torch.zeros(70, dtype=torch.bool),
+                 torch.ones(70, dtype=torch.bool), torch.arange(70) == 69):
+        packed, plain = bits.aggregate(kept), aggregate_masks(visible, amodal, kept)
+        assert packed.keys() == plain.keys()
+        for name in plain:
+            assert torch.equal(packed[name], plain[name]), name
 
 
 def test_aggregate_masks_with_nothing_kept_or_nothing_dropped() -> None:

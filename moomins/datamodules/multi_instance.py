@@ -17,7 +17,7 @@ from torch import Tensor
 from torch.utils.data import DataLoader, Dataset, Subset
 
 from moomins.errors import ConfigError
-from moomins.masking import MaskedTargets, masked_targets
+from moomins.masking import InstanceMaskBits, MaskedTargets, targets_from_masks
 from moomins.scene import MultiInstanceScene
 
 
@@ -80,6 +80,7 @@ class InstanceDropoutDataset(Dataset):
         self.image = torch.from_numpy(np.ascontiguousarray(scene.image)).float()
         self.visible = torch.from_numpy(np.ascontiguousarray(scene.visible_masks))
         self.amodal = torch.from_numpy(np.ascontiguousarray(scene.amodal_masks))
+        self.mask_bits = InstanceMaskBits.of(self.visible, self.amodal)
         self.steps = int(steps)
         self.rate = float(instance_dropout)
         self.background = background
@@ -97,7 +98,8 @@ class InstanceDropoutDataset(Dataset):
         active = self._active().detach().cpu().bool()
         kept = sample_kept_instances(active, self.rate, generator)
         bg = background_colour(self.background, self.image.shape[-1], generator)
-        return masked_targets(self.image, self.visible, self.amodal, kept, bg, self.mask_band_px, step=int(step))
+        return targets_from_masks(self.image, self.mask_bits.aggregate(kept), kept, bg, self.mask_band_px,
+                                  step=int(step))
 
 
 class MultiInstanceDataModule(L.LightningDataModule):

@@ -20,6 +20,8 @@ from moomins.errors import ConfigError
 from moomins.geometry import pixel_rays
 
 SSIM_WINDOW = 11  # 3DGS: an 11×11 Gaussian window, sigma 1.5 (kornia's fixed sigma)
+SSIM_SIGMA = 1.5
+SSIM_C1, SSIM_C2 = 0.01**2, 0.03**2  # (0.01 L)^2, (0.03 L)^2 for images in [0, 1] (L = 1)
 BCE_EPS = 1e-6
 
 
@@ -100,11 +102,16 @@ def normals_from_depth(depth: Tensor, K: Tensor) -> Tensor:
     points = z[..., None] * rays
     dx = points[1:-1, 2:] - points[1:-1, :-2]
     dy = points[2:, 1:-1] - points[:-2, 1:-1]
-    n = F.normalize(torch.cross(dx, dy, dim=-1), dim=-1)
-    facing = torch.where((n * rays[1:-1, 1:-1]).sum(-1, keepdim=True) > 0, -n, n)
     valid = (z[1:-1, 1:-1] > 0) & (z[1:-1, 2:] > 0) & (z[1:-1, :-2] > 0) & (z[2:, 1:-1] > 0) & (z[:-2, 1:-1] > 0)
-    inner = torch.where(valid[..., None], facing, torch.zeros_like(facing))
+    inner = facing_unit_normals(dx, dy, rays[1:-1, 1:-1], valid)
     return F.pad(inner.permute(2, 0, 1), (1, 1, 1, 1)).permute(1, 2, 0)
+
+
+def facing_unit_normals(dx: Tensor, dy: Tensor, rays: Tensor, valid: Tensor) -> Tensor:
+    """normalise(dx x dy) (..., 3) flipped to face the camera (n . ray <= 0), zero where not ``valid`` (...)."""
+    n = F.normalize(torch.cross(dx, dy, dim=-1), dim=-1)
+    facing = torch.where((n * rays).sum(-1, keepdim=True) > 0, -n, n)
+    return torch.where(valid[..., None], facing, torch.zeros_like(facing))
 
 
 def normal_consistency_loss(normal: Tensor, depth: Tensor, alpha: Tensor, K: Tensor) -> Tensor:

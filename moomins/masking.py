@@ -1,7 +1,7 @@
 """Instance-dropout masks and the masked reference and render (MooMIns Sec. 4.4, Eqs. 1-3).
 
-Pure tensor functions, importing only torch: the datamodule (which may not import the model) and
-the model both use them.
+Pure tensor functions, importing only torch and :mod:`moomins.pixel_domain`: the datamodule (which
+may not import the model) and the model both use them.
 
 Notation (Sec. 4.4 "Instance Dropout"): Q is the set of kept instances, D the dropped ones;
 M_v,j / M_a,j the visible / amodal reference mask of instance j.
@@ -30,10 +30,13 @@ with C_pre the premultiplied shaded colour (no background) and α the rendered o
 
 Masks are float tensors in {0, 1} of shape (H, W) (or (H, W, 1)); images are (H, W, C).
 Visible masks of different instances are assumed disjoint (a pixel shows one instance).
+Eqs. 1-3 act pixel by pixel, so the same functions take the pixel arrays (n, C) and masks (n,)
+or (n, 1) of a :class:`~moomins.pixel_domain.PixelDomain`.
 
 :class:`MaskedTargets` is the reference side of one masked pair (Eq. 1 and the masks Eqs. 2-3
 need), made by :func:`masked_targets` for a training step (the datamodule) and for the
-renders of instance removal and image logging; :meth:`MaskedTargets.render` is the render side.
+renders of instance removal and image logging; :meth:`MaskedTargets.render` is the render side;
+:meth:`MaskedTargets.on` gives both on the pixels of a domain (:class:`PixelTargets`).
 """
 
 from __future__ import annotations
@@ -43,10 +46,13 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from moomins.pixel_domain import PixelDomain
+
 
 def _as_channel_mask(mask: Tensor, like: Tensor) -> Tensor:
-    """A (H, W) or (H, W, 1) mask as (H, W, 1) in the dtype of ``like``."""
-    if mask.dim() == 2:
+    """A mask with or without the channel axis of ``like`` ((H, W) or (H, W, 1) for images (H, W, C);
+    (n,) or (n, 1) for the pixel arrays (n, C) of a domain), with that axis, in the dtype of ``like``."""
+    if mask.dim() == like.dim() - 1:
         mask = mask[..., None]
     return mask.to(like.dtype)
 
@@ -224,6 +230,36 @@ class MaskedTargets:
 
     def render(self, c_pre: Tensor, alpha: Tensor) -> Tensor:
         """I_est,mask for these targets (Eqs. 2-3, :func:`masked_render`); c_pre (H, W, C), alpha (H, W, 1)."""
+        return masked_render(c_pre, alpha, self.m_diff_kept, self.m_v_drop, self.background)
+
+    def support(self) -> Tensor:
+        """(H, W) bool: where the masks are not all zero (M_a,kept, M_v,kept or the band); the target
+        is the background everywhere else, and the mask loss has its constant there."""
+        return (self.m_a_kept > 0) | (self.m_v_kept > 0) | (self.band > 0)
+
+    def on(self, domain: PixelDomain) -> "PixelTargets":
+        """These targets on the pixels of ``domain``."""
+        def pick(mask: Tensor) -> Tensor:
+            return domain.gather(mask[..., None])
+
+        return PixelTargets(background=self.background, target=domain.gather(self.target),
+                            m_a_kept=pick(self.m_a_kept), m_diff_kept=pick(self.m_diff_kept),
+                            m_v_drop=pick(self.m_v_drop), band=pick(self.band))
+
+
+@dataclass
+class PixelTargets:
+    """:class:`MaskedTargets` on the pixels of a domain: arrays (n, C) and (n, 1) in its order."""
+
+    background: Tensor  # (C,)
+    target: Tensor  # (n, C) I_ref,mask (Eq. 1)
+    m_a_kept: Tensor  # (n, 1)
+    m_diff_kept: Tensor  # (n, 1)
+    m_v_drop: Tensor  # (n, 1)
+    band: Tensor  # (n, 1)
+
+    def render(self, c_pre: Tensor, alpha: Tensor) -> Tensor:
+        """I_est,mask (n, C) (Eqs. 2-3, :func:`masked_render`) of c_pre (n, C) and alpha (n, 1)."""
         return masked_render(c_pre, alpha, self.m_diff_kept, self.m_v_drop, self.background)
 
 

@@ -103,7 +103,7 @@ def finish_run(system: MooMInsSystem, scene: MultiInstanceScene, init: Initialis
         rendered = system.render(system.poses.active.nonzero().squeeze(1), dropout=False)
     write_poses(out_dir / "poses.json", R, t, scene.instance_ids, ~active)
     write_canonical_ply(out_dir / "canonical.ply", dict(system.surfels.params))
-    write_renders(out_dir / "renders", rendered.c_pre.detach().cpu().numpy(),
+    write_renders(out_dir / "renders", rendered.image().detach().cpu().numpy(),
                   rendered.raster.alpha.detach().cpu().numpy(), scene)
     results: dict[str, Optional[StageResult]] = evaluation.results if evaluation is not None else {}
     final = results.get("final")

@@ -24,15 +24,9 @@ from torch import Tensor, nn
 
 from moomins.errors import ConfigError
 from moomins.models.illumination import Illumination
+from moomins.pixel_domain import PixelDomain, gather_rows, pixel_rays
 
 ALPHA_SHADE_MIN = 0.05  # SV shades only where the accumulated opacity exceeds this
-
-
-def _rays_at(K: Tensor, flat_index: Tensor, width: int) -> Tensor:
-    """K^-1 (x, y, 1) (n, 3) at the pixels with row-major flat indices (n,) only."""
-    xs = (flat_index % width).to(K.dtype)
-    ys = torch.div(flat_index, width, rounding_mode="floor").to(K.dtype)
-    return torch.stack([xs, ys, torch.ones_like(xs)], dim=-1) @ torch.linalg.inv(K).T
 
 
 def reflected_direction(towards_camera: Tensor, normal: Tensor) -> Tensor:
@@ -58,6 +52,11 @@ class DeferredShader(nn.Module):
         super().__init__()
         self.illumination = illumination
         self.alpha_threshold = float(alpha_threshold)
+
+    def lit(self, diffuse_only: bool) -> bool:
+        """Whether a shading adds specular light: not in the diffuse warm-up, and some light is on."""
+        light = self.illumination
+        return not diffuse_only and light is not None and (light.far is not None or light.near is not None)
 
     def forward(
         self,
@@ -92,23 +91,41 @@ class DeferredShader(nn.Module):
                 raise ConfigError(f"shading: {name} must have shape {(height, width, ch)}, got {tuple(t.shape)}")
         if albedo_pre.dim() != 3 or tuple(albedo_pre.shape[:2]) != (height, width):
             raise ConfigError(f"shading: albedo_pre must have shape ({height}, {width}, C), got {tuple(albedo_pre.shape)}")
-        mask = alpha.detach()[..., 0] > self.alpha_threshold
-        light = self.illumination
-        no_light = light is None or (light.far is None and light.near is None)
-        if diffuse_only or no_light:
+        if not self.lit(diffuse_only):
+            mask = alpha.detach()[..., 0] > self.alpha_threshold
             return {"color": albedo_pre, "specular": alpha.new_zeros(height, width, 1), "mask": mask}
+        domain = PixelDomain.everywhere(height, width, alpha.device)
+        out = self.shade_pixels(domain, *(domain.gather(t) for t in (albedo_pre, roughness_pre, alpha, normal, depth)),
+                                K=K, diffuse_only=diffuse_only)
+        return {"color": domain.scatter(out["color"]), "specular": domain.scatter(out["specular"]),
+                "mask": out["mask"].reshape(height, width)}
+
+    def shade_pixels(
+        self,
+        domain: PixelDomain,
+        albedo_pre: Tensor,
+        roughness_pre: Tensor,
+        alpha: Tensor,
+        normal: Tensor,
+        depth: Tensor,
+        K: Tensor,
+        diffuse_only: bool = False,
+    ) -> dict[str, Tensor]:
+        """:meth:`forward` on the pixels of ``domain``: the G-buffer as arrays (n, C), (n, 1), (n, 1),
+        (n, 3), (n, 1) in its order; returns ``color`` (n, C), ``specular`` (n, 1), ``mask`` (n,)."""
+        mask = alpha.detach()[:, 0] > self.alpha_threshold
+        if not self.lit(diffuse_only):
+            return {"color": albedo_pre, "specular": alpha.new_zeros(alpha.shape[0], 1), "mask": mask}
         # Gather the shaded pixels first: no position, direction or light lookup is computed
         # anywhere else, so garbage (even NaN) in unshaded pixels cannot leak into the result.
-        idx = torch.nonzero(mask.reshape(-1)).squeeze(-1)
-        a = alpha.reshape(-1, 1).index_select(0, idx)
-        rays = _rays_at(K.to(depth.dtype), idx, width)
-        points = depth.reshape(-1, 1).index_select(0, idx) * rays
+        idx = torch.nonzero(mask).squeeze(-1)
+        a, z, rough_pre, n_pre = gather_rows(torch.cat([alpha, depth, roughness_pre, normal], dim=1), idx).split(
+            (1, 1, 1, 3), dim=1)
+        rays = pixel_rays(K.to(depth.dtype), domain.index.index_select(0, idx), domain.width)
+        points = z * rays
         towards_camera = F.normalize(-points, dim=-1)
-        n = F.normalize(normal.reshape(-1, 3).index_select(0, idx), dim=-1)
-        w_o = reflected_direction(towards_camera, n)
-        rough = (roughness_pre.reshape(-1, 1).index_select(0, idx) / a).clamp(0.0, 1.0)
-        c_spec = light.specular(points, w_o, rough)
-        zeros = alpha.new_zeros(height * width, 1)
-        specular = zeros.index_put((idx,), c_spec).reshape(height, width, 1)
-        color = albedo_pre + zeros.index_put((idx,), a * c_spec).reshape(height, width, 1)
-        return {"color": color, "specular": specular, "mask": mask}
+        w_o = reflected_direction(towards_camera, F.normalize(n_pre, dim=-1))
+        c_spec = self.illumination.specular(points, w_o, (rough_pre / a).clamp(0.0, 1.0))
+        zeros = alpha.new_zeros(alpha.shape[0], 1)
+        specular = zeros.index_put((idx,), c_spec)
+        return {"color": albedo_pre + zeros.index_put((idx,), a * c_spec), "specular": specular, "mask": mask}

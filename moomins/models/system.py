@@ -34,6 +34,8 @@ from moomins.losses import (
     total_loss,
 )
 from moomins.masking import MaskedTargets
+from moomins.pixel_domain import PixelDomain
+from moomins.pixel_losses import distortion_loss_on, mask_bce_loss_on, normal_consistency_loss_on, photometric_loss_on
 from moomins.models import optim_ops
 from moomins.models.compose import ComposedScene, compose_instances, gaussian_dropout_mask
 from moomins.models.illumination import Illumination
@@ -49,12 +51,25 @@ from moomins.strategy.removal import RemovalState, RemovalStrategy, removal_scal
 
 @dataclass
 class Rendering:
-    """One render of G_multi: the rasterizer's G-buffer, the composed scene and the shaded colour."""
+    """One render of G_multi: the rasterizer's G-buffer, the composed scene and the shaded colour on
+    the pixels of a domain (every pixel, or those a training step computes: :mod:`moomins.pixel_domain`)."""
 
     raster: RasterOutput
     scene: ComposedScene
-    c_pre: Tensor  # (H,W,C) premultiplied shaded colour C_pre, no background
-    shading: dict[str, Tensor]  # the shader's outputs (``color``, ``specular``, ``mask``)
+    pixels: PixelDomain
+    gbuffer: dict[str, Tensor]  # the raster's per-pixel outputs on ``pixels``, (n, D) each
+    c_pre: Tensor  # (n,C) premultiplied shaded colour C_pre, no background
+    shading: dict[str, Tensor]  # the shader's outputs (``color``, ``specular``, ``mask``) on ``pixels``
+
+    def on_pixels(self, name: str) -> Tensor:
+        """The raster output ``name`` (a :class:`RasterOutput` image) on ``pixels``, (n, D)."""
+        if name not in self.gbuffer:
+            self.gbuffer[name] = self.pixels.gather(getattr(self.raster, name))
+        return self.gbuffer[name]
+
+    def image(self) -> Tensor:
+        """(H,W,C) C_pre (0 outside the domain, where nothing is rendered)."""
+        return self.pixels.scatter(self.c_pre)
 
 
 class MooMInsSystem(L.LightningModule):
@@ -126,32 +141,44 @@ class MooMInsSystem(L.LightningModule):
             keep = gaussian_dropout_mask(self.surfels.n, rate, self._dropout_generator, self.K.device)
         return compose_instances(surf, R, t, kept_index.to(self.K.device), keep, rate)
 
-    def render(self, kept_index: Tensor, dropout: bool = False, diffuse_only: bool = False) -> Rendering:
-        """Rasterise G_multi once (albedo + roughness as features) and shade it (deferred)."""
+    def render(self, kept_index: Tensor, dropout: bool = False, diffuse_only: bool = False,
+               support: Optional[Tensor] = None) -> Rendering:
+        """Rasterise G_multi once (albedo + roughness as features) and shade it (deferred), on every
+        pixel, or (``support`` (H,W) bool: where the targets' masks lie) on the domain of the pixels
+        that are rendered or in the support."""
         scene = self.compose(kept_index, dropout)
         channels = scene.albedo.shape[1]
         features = torch.cat([scene.albedo, scene.roughness], dim=-1)
         inputs = RasterInputs(scene.means, scene.quats, scene.scales, scene.opacities, features, self.K,
                               self.width, self.height, background=None, near=self.near, far=self.far)
         out = inputs.render(self.rasterize)
-        shaded = self.shader(
-            albedo_pre=out.features[..., :channels],
-            roughness_pre=out.features[..., channels:channels + 1],
-            alpha=out.alpha,
-            normal=out.normal,
-            depth=out.depth,
+        if support is None:
+            pixels = PixelDomain.everywhere(self.height, self.width, self.K.device)
+        else:
+            pixels = PixelDomain.of((out.alpha.detach()[..., 0] > 0) | support)
+        rendered = Rendering(raster=out, scene=scene, pixels=pixels, gbuffer={}, c_pre=out.features,
+                             shading={})
+        feats = rendered.on_pixels("features")
+        shaded = self.shader.shade_pixels(
+            pixels,
+            albedo_pre=feats[:, :channels],
+            roughness_pre=feats[:, channels:channels + 1],
+            alpha=rendered.on_pixels("alpha"),
+            normal=rendered.on_pixels("normal"),
+            depth=rendered.on_pixels("depth"),
             K=self.K,
             diffuse_only=diffuse_only,
         )
-        return Rendering(raster=out, scene=scene, c_pre=shaded["color"], shading=shaded)
+        rendered.c_pre, rendered.shading = shaded["color"], shaded
+        return rendered
 
     def check_render(self, kept_index: Tensor, step: int) -> tuple[Tensor, RasterOutput]:
-        """(C_pre, raster) of the instances ``kept_index`` without dropout, shaded as training step
-        ``step`` shades (the render instance removal and image logging compare with the photo)."""
+        """(C_pre (H,W,C), raster) of the instances ``kept_index`` without dropout, shaded as training
+        step ``step`` shades (the render instance removal and image logging compare with the photo)."""
         with torch.no_grad():
             rendered = self.render(kept_index.to(self.K.device), dropout=False,
                                    diffuse_only=self.schedule.phase(step).diffuse_only)
-        return rendered.c_pre, rendered.raster
+        return rendered.image(), rendered.raster
 
     # ------------------------------------------------------------------------------ training
     def training_step(self, batch: MaskedTargets, batch_idx: int) -> Tensor:
@@ -160,7 +187,9 @@ class MooMInsSystem(L.LightningModule):
         self.apply_learning_rates(phase)
         if self.schedule.events(step).reinitialise:
             self.reinitialise()
-        rendered = self.render(batch.kept_index, dropout=True, diffuse_only=phase.diffuse_only)
+        # Blurred images are compared on every pixel; sharp ones on the pixels that can differ.
+        support = None if phase.blur_px > 0.0 else batch.support()
+        rendered = self.render(batch.kept_index, dropout=True, diffuse_only=phase.diffuse_only, support=support)
         loss, weighted = self.loss(rendered, batch, phase)
         optimizer = self.optimizers()
         optimizer.zero_grad(set_to_none=True)
@@ -184,20 +213,40 @@ class MooMInsSystem(L.LightningModule):
         return every > 0 and ((step + 1) % every == 0 or step + 1 >= int(trainer.max_steps))
 
     def loss(self, rendered: Rendering, targets: MaskedTargets, phase: Phase) -> tuple[Tensor, dict[str, Tensor]]:
-        """L of Eq. "Final Loss" for one step, and its weighted terms (0 while a term is off)."""
-        cfg, out = self.config.loss, rendered.raster
+        """L of Eq. "Final Loss" for one step, and its weighted terms (0 while a term is off): on the
+        rendering's pixels (:mod:`moomins.pixel_losses`), or on whole blurred images while the
+        coarse-to-fine blur lasts (then ``rendered`` must cover every pixel)."""
+        if phase.blur_px > 0.0:
+            return self._blurred_loss(rendered, targets, phase)
+        cfg, pixels = self.config.loss, rendered.pixels
         # Eqs. 2–3: the render masked where kept instances are occluded, composited over this
         # step's background; the target (Eq. 1) comes masked from the datamodule.
-        estimate = targets.render(rendered.c_pre, out.alpha)
-        target, alpha, m_a_kept, band = targets.target, out.alpha, targets.m_a_kept, targets.band
-        if phase.blur_px > 0.0:
-            estimate, target, alpha = (gaussian_blur(x, phase.blur_px) for x in (estimate, target, alpha))
-            m_a_kept, band = gaussian_blur(m_a_kept[..., None], phase.blur_px)[..., 0], None
+        on = targets.on(pixels)
+        alpha = rendered.on_pixels("alpha")
+        estimate = on.render(rendered.c_pre, alpha)
+        depth = "median_depth" if self.config.normal_depth == "median" else "depth"
+        terms = phase.losses  # a term is not computed before its start step (L_n is not cheap)
+        return total_loss({
+            "photometric": photometric_loss_on(pixels, estimate, on.target, on.background, cfg.lambda_ssim)
+            if terms.photometric else None,
+            "mask": mask_bce_loss_on(pixels, alpha, on.m_a_kept, ignore=on.band) if terms.mask else None,
+            "normal": normal_consistency_loss_on(pixels, rendered.on_pixels("normal"), rendered.on_pixels(depth),
+                                                 alpha, self.K) if terms.normal else None,
+            "distortion": distortion_loss_on(pixels, rendered.on_pixels("distortion")) if terms.distortion else None,
+        }, vars(cfg.weights))
+
+    def _blurred_loss(self, rendered: Rendering, targets: MaskedTargets,
+                      phase: Phase) -> tuple[Tensor, dict[str, Tensor]]:
+        """:meth:`loss` with the images, the alpha and the kept amodal masks blurred by ``phase.blur_px``."""
+        cfg, out = self.config.loss, rendered.raster
+        estimate = gaussian_blur(targets.render(rendered.image(), out.alpha), phase.blur_px)
+        target, alpha = gaussian_blur(targets.target, phase.blur_px), gaussian_blur(out.alpha, phase.blur_px)
+        m_a_kept = gaussian_blur(targets.m_a_kept[..., None], phase.blur_px)[..., 0]
         depth = out.median_depth if self.config.normal_depth == "median" else out.depth
-        on = phase.losses  # a term is not computed before its start step (L_n is not cheap)
+        on = phase.losses
         return total_loss({
             "photometric": photometric_loss(estimate, target, cfg.lambda_ssim) if on.photometric else None,
-            "mask": mask_bce_loss(alpha, m_a_kept, ignore=band) if on.mask else None,
+            "mask": mask_bce_loss(alpha, m_a_kept) if on.mask else None,
             "normal": normal_consistency_loss(out.normal, depth, out.alpha, self.K) if on.normal else None,
             "distortion": distortion_loss(out.distortion) if on.distortion else None,
         }, vars(cfg.weights))

@@ -46,8 +46,8 @@ def test_gradients_reach_surfels_poses_and_light_only(tiny_die_scene_dir: Path) 
                                   mask_band_px=0)[0]
     rendered = system.render(item.kept_index, dropout=True, diffuse_only=False)
     out = rendered.raster
-    estimate = masked_render(rendered.c_pre, out.alpha, item.m_diff_kept, item.m_v_drop, item.background)
-    assert torch.equal(item.render(rendered.c_pre, out.alpha), estimate)  # the targets' own masked render
+    estimate = masked_render(rendered.image(), out.alpha, item.m_diff_kept, item.m_v_drop, item.background)
+    assert torch.equal(item.render(rendered.image(), out.alpha), estimate)  # the targets' own masked render
     photometric_loss(estimate, item.target, 0.2).backward()
     for name, p in system.surfels.params.items():
         assert p.grad is not None and float(p.grad.abs().sum()) > 0, name
@@ -122,13 +122,13 @@ def test_single_instance_pose_recovers_from_five_degrees() -> None:
                              config=config, schedule=schedule, rasterizer=BACKEND, seed=0)
 
     with torch.no_grad():
-        target = make(R_gt).render(torch.tensor([0])).c_pre
+        target = make(R_gt).render(torch.tensor([0])).image()
     R0 = random_rotations_exact_angle(1, 5.0, generator=torch.Generator().manual_seed(4)).float() @ R_gt
     system = make(R0)
     optimizer = torch.optim.Adam([system.poses.rot6d, system.poses.trans], lr=3e-3)
     for step in range(200):
         optimizer.zero_grad()
-        photometric_loss(system.render(torch.tensor([0])).c_pre, target, 0.2).backward()
+        photometric_loss(system.render(torch.tensor([0])).image(), target, 0.2).backward()
         optimizer.step()
         R, _ = system.poses.matrices()
         error = float(rotation_angle_deg(R[0].detach().double().T @ R_gt[0].double()))
@@ -178,7 +178,7 @@ def test_the_check_render_uses_no_dropout(tiny_die_scene_dir: Path) -> None:
     assert torch.equal(system._dropout_generator.get_state(), before)
     with torch.no_grad():
         plain = system.render(torch.arange(scene.J), dropout=False, diffuse_only=system.schedule.phase(5).diffuse_only)
-    assert torch.equal(c_pre, plain.c_pre) and torch.equal(raster.alpha, plain.raster.alpha)
+    assert torch.equal(c_pre, plain.image()) and torch.equal(raster.alpha, plain.raster.alpha)
 
 
 def test_a_run_resumes_from_its_checkpoint_after_the_surfels_grew(tiny_die_scene_dir: Path, tmp_path: Path) -> None:

@@ -15,17 +15,20 @@ A domain is a list of flat row-major pixel indices; per-pixel values live in arr
 that order, and one extra "constant slot" n stands for every pixel outside the domain (the
 background colour, zero depth). :meth:`PixelDomain.tiles` gives the square tiles that cover every
 pixel within a radius of the domain, each with the slots of its halo, for the windowed terms.
-Imports only torch: the losses and the masking use it.
+Imports only torch and :mod:`moomins.geometry`: the losses and the masking use it.
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Optional
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from moomins import geometry
 
 
 class _GatherRows(torch.autograd.Function):
@@ -50,12 +53,23 @@ def gather_rows(table: Tensor, index: Tensor) -> Tensor:
     return _GatherRows.apply(table, index)
 
 
-def pixel_rays(K: Tensor, index: Tensor, width: int, dx: int = 0, dy: int = 0) -> Tensor:
-    """K^-1 (x + dx, y + dy, 1) (n, 3) at the pixels with row-major flat indices ``index`` (n,) (as
-    :func:`moomins.geometry.pixel_rays` computes them for a whole image)."""
-    x = (index % width + dx).to(K.dtype)
-    y = (torch.div(index, width, rounding_mode="floor") + dy).to(K.dtype)
-    return torch.stack([x, y, torch.ones_like(x)], dim=-1) @ torch.linalg.inv(K).T
+@functools.lru_cache(maxsize=4)
+def _ray_table(k: tuple[float, ...], height: int, width: int, dtype: torch.dtype, device: str) -> Tensor:
+    """(H * W, 3) :func:`moomins.geometry.pixel_rays` of the intrinsics with entries ``k`` (row-major)."""
+    K = torch.tensor(k, dtype=dtype, device=device).view(3, 3)
+    return geometry.pixel_rays(K, height, width).reshape(-1, 3)
+
+
+def pixel_rays(K: Tensor, index: Tensor, height: int, width: int) -> Tensor:
+    """K^-1 (x, y, 1) (n, 3) at the pixels with row-major flat indices ``index`` (n,) of an ``height`` x
+    ``width`` image: the rows of :func:`moomins.geometry.pixel_rays` (the same values).
+
+    The table is computed once per intrinsics and image size (K is fixed for a run): a step asked
+    for rays six times, and each time inverted K and multiplied (n, 3) pixel coordinates by it,
+    measured ~6 % of a demo step; a gather of the table's rows is a fraction of that.
+    """
+    table = _ray_table(tuple(K.detach().reshape(-1).tolist()), int(height), int(width), K.dtype, str(K.device))
+    return table.index_select(0, index)
 
 
 def reflect_index(i: Tensor, size: int) -> Tensor:

@@ -109,15 +109,17 @@ def normals_from_depth_on(domain: PixelDomain, depth: Tensor, K: Tensor) -> Tens
     A neighbour outside the domain has depth 0 (nothing is rendered there), which makes the normal
     zero, as in the full image; so do the image border pixels.
     """
-    K = K.to(depth.dtype)
     neighbours, interior = domain.neighbour_slots()
     z = depth.reshape(-1)
     z_near = torch.cat([z, z.new_zeros(1)]).index_select(0, neighbours.reshape(-1)).view(4, -1)
-    points = [z_near[k, :, None] * pixel_rays(K, domain.index, domain.width, dx, dy)
-              for k, (dx, dy) in enumerate(((-1, 0), (1, 0), (0, -1), (0, 1)))]
+    # The rays of the pixel and of its neighbours x - 1, x + 1, y - 1, y + 1 in one gather; a
+    # border pixel's neighbours are clamped into the image (its normal is zero: not ``valid``).
+    offsets = torch.tensor([0, -1, 1, -domain.width, domain.width], device=domain.index.device)
+    around = (domain.index[None, :] + offsets[:, None]).clamp(0, domain.size - 1)
+    rays = pixel_rays(K.to(depth.dtype), around.reshape(-1), domain.height, domain.width).view(5, -1, 3)
+    points = z_near[:, :, None] * rays[1:]
     valid = interior & (z > 0) & (z_near > 0).all(dim=0)
-    rays = pixel_rays(K, domain.index, domain.width)
-    return facing_unit_normals(points[1] - points[0], points[3] - points[2], rays, valid)
+    return facing_unit_normals(points[1] - points[0], points[3] - points[2], rays[0], valid)
 
 
 def normal_consistency_loss_on(domain: PixelDomain, normal: Tensor, depth: Tensor, alpha: Tensor,

@@ -121,7 +121,7 @@ class DeferredShader(nn.Module):
         idx = torch.nonzero(mask).squeeze(-1)
         a, z, rough_pre, n_pre = gather_rows(torch.cat([alpha, depth, roughness_pre, normal], dim=1), idx).split(
             (1, 1, 1, 3), dim=1)
-        rays = pixel_rays(K.to(depth.dtype), domain.index.index_select(0, idx), domain.width)
+        rays = pixel_rays(K.to(depth.dtype), domain.index.index_select(0, idx), domain.height, domain.width)
         points = z * rays
         towards_camera = F.normalize(-points, dim=-1)
         w_o = reflected_direction(towards_camera, F.normalize(n_pre, dim=-1))

@@ -16,11 +16,12 @@ set to the surfel count by splitting every surfel (``optim_ops.split``, what den
 does) and runs a real ``Trainer.fit`` of warm-up + measured steps. The schedule is the
 experiment's, except that every part of a late step is on from step 0 (no blur, shape free,
 specular shading, every loss term; density control gathers and densifies with its cap at the
-surfel count), so the step measured is the costliest one a run repeats. Every stage is timed by
-a wrapper around the method that does it (exclusive time; what a stage calls inside another
-stage counts for the outer one, except the rasterizer's backward inside the backward and
-logging anywhere); "Lightning + rest" is the step's wall time (from one ``on_train_batch_end``
-to the next) minus the stages. The table gives the median milliseconds over the measured steps.
+surfel count, and prunes nothing by opacity), so the step measured is the costliest one a run
+repeats. Every stage is timed by a wrapper around the method that does it (exclusive time; what
+a stage calls inside another stage counts for the outer one, except the rasterizer's backward
+inside the backward and logging anywhere; building the step's pixel domain and gathering the
+G-buffer onto it fall in "Lightning + rest"); "Lightning + rest" is the step's wall time (from
+one ``on_train_batch_end`` to the next) minus the stages. The table gives the median milliseconds over the measured steps.
 
 The machine is shared: absolute times move with its load (printed before and after each worker);
 compare the two checkouts by their ratio, measured together. Never part of the test pass.
@@ -47,6 +48,10 @@ SCENES = {"demo": "+experiment=demo", "xyz_die": "+experiment=xyz_die"}
 STEADY_OVERRIDES = [
     "model.coarse_to_fine.until_fraction=0", "model.shape_start_fraction=0", "model.diffuse_warmup_steps=0",
     "model.loss.start.normal=0", "model.loss.start.distortion=0", "callbacks.mesh_eval.enabled=false",
+    # No opacity pruning: the demo's surfels start at opacity 0.1 and split ones drop below the
+    # threshold, so a run grown to 20 000 fell to ~3 000 within 30 steps (measured) and the
+    # medians were not of the count asked for.
+    "callbacks.adc.prune_opacity=0",
 ]
 STAGES = {  # key: label, in the order of a step
     "data": "data", "compose": "compose", "rasterize": "rasterize forward", "shade": "shade",

@@ -21,7 +21,8 @@ repeats. Every stage is timed by a wrapper around the method that does it (exclu
 a stage calls inside another stage counts for the outer one, except the rasterizer's backward
 inside the backward and logging anywhere; building the step's pixel domain and gathering the
 G-buffer onto it fall in "Lightning + rest"); "Lightning + rest" is the step's wall time (from
-one ``on_train_batch_end`` to the next) minus the stages. The table gives the median milliseconds over the measured steps.
+one ``on_train_batch_end`` to the next) minus the stages. The table gives the median
+milliseconds over the measured steps.
 
 The machine is shared: absolute times move with its load (printed before and after each worker);
 compare the two checkouts by their ratio, measured together. Never part of the test pass.

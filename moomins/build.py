@@ -24,6 +24,7 @@ from moomins.configs.store import to_schema
 from moomins.datamodules.multi_instance import InstanceDropoutDataset, MultiInstanceDataModule
 from moomins.errors import ConfigError
 from moomins.init.base import Initialisation
+from moomins.init.priors.mask_centring import centre_translations_on_masks
 from moomins.models.compose import compose_instances
 from moomins.models.illumination import Illumination
 from moomins.models.poses import InstancePoses
@@ -81,6 +82,23 @@ def build_surfels(init: Initialisation, surfel_cfg: SurfelConfig, channels: int,
     raise ConfigError(f"unknown initial geometry {init.geometry!r} (expected sphere or points)")
 
 
+def centred_translations(init: Initialisation, scene: MultiInstanceScene) -> np.ndarray:
+    """The initial translations moved parallel to the image plane onto the masks' centroids
+    (:mod:`moomins.init.priors.mask_centring`); the amodal masks where the scene has them."""
+    if init.geometry == "points" and init.points is not None and len(init.points):
+        centre = np.asarray(init.points, float).mean(0)
+    else:
+        centre = np.zeros(3) if init.center is None else np.asarray(init.center, float)
+    # a scene without amodal masks carries a copy of the visible ones
+    amodal = None if np.array_equal(scene.amodal_masks, scene.visible_masks) else scene.amodal_masks
+    centring = centre_translations_on_masks(init.R, init.t, scene.K, centre, scene.visible_masks, amodal)
+    moved = centring.shift_px[centring.used]
+    log.info("translations centred on the %s masks: %d of %d instances moved, median %.1f px, max %.1f px",
+             "visible" if amodal is None else "amodal", int(centring.used.sum()), len(init.t),
+             float(np.median(moved)) if moved.size else 0.0, float(moved.max()) if moved.size else 0.0)
+    return centring.t
+
+
 def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation) -> MooMInsSystem:
     """Surfels, poses and illumination from the initialisation; probes in the box of G_multi."""
     seed = int(cfg.seed)
@@ -88,7 +106,8 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
     callbacks = callbacks_config(cfg)
     schedule = build_schedule(model, callbacks, int(cfg.trainer.max_steps), scene)
     surfels = build_surfels(init, model.surfels, scene.channels, seed)
-    poses = InstancePoses(torch.as_tensor(init.R).float(), torch.as_tensor(init.t).float())
+    t = centred_translations(init, scene) if model.centre_on_masks else init.t
+    poses = InstancePoses(torch.as_tensor(init.R).float(), torch.as_tensor(t).float())
     hull = model.surfels.geometry == "hull"
     painter = None
     if model.surfels.albedo_init == "project" or hull:

@@ -125,6 +125,9 @@ class ModelConfig:
     # paper). Not a training schedule: the fixed-point study (+experiment=fixed_point) fits the
     # object at GT poses first, then releases the poses to see where the loss holds them.
     pose_start_fraction: float = 0.0
+    # Before the first step, move each instance parallel to the image plane so that the object's
+    # centre projects on its mask's centroid (moomins/init/priors/mask_centring.py; not in the paper).
+    centre_on_masks: bool = False
     mask_band_px: int = 1  # L_m ignores this many px on both sides of mask boundaries (0: the paper)
     coarse_to_fine: CoarseToFineConfig = field(default_factory=CoarseToFineConfig)
     diffuse_warmup_steps: int = 700  # Spherical Voronoi: diffuse only at first

@@ -91,6 +91,7 @@ class Phase:
     translation_only: bool  # the coarse phase: only the translations move
     shape_frozen: bool  # the surfels' shape (SHAPE_GROUPS) does not move yet
     poses_frozen: bool  # the instance poses (POSE_GROUPS) do not move yet
+    gaussian_dropout: bool  # DropGaussian's r_i applies to this step's canonical surfels
     diffuse_only: bool  # Spherical Voronoi's warm-up: no specular light
     losses: LossTerms
 
@@ -173,6 +174,7 @@ class Schedule:
     translation_only: bool
     shape_start_step: int
     pose_start_step: int
+    gaussian_dropout_until_step: int
     diffuse_until_step: int
     loss_starts: dict[str, int]
     reinitialise_step: int
@@ -202,6 +204,7 @@ class Schedule:
             translation_only=bool(c2f.translation_only),
             shape_start_step=shape_start,
             pose_start_step=int(round(float(model.pose_start_fraction) * max_steps)),
+            gaussian_dropout_until_step=int(round(float(model.gaussian_dropout_until_fraction) * max_steps)),
             diffuse_until_step=int(round(model.diffuse_warmup_steps * scale)),
             loss_starts={name: int(round(getattr(model.loss.start, name) * scale)) for name in LOSS_TERMS},
             # The coarse phase moved the instances: whatever was derived from the initial poses is
@@ -224,6 +227,7 @@ class Schedule:
             translation_only=self.translation_only and step < self.blur_until_step,
             shape_frozen=step < self.shape_start_step,
             poses_frozen=step < self.pose_start_step,
+            gaussian_dropout=step < self.gaussian_dropout_until_step,
             diffuse_only=step < self.diffuse_until_step,
             losses=LossTerms(**{name: step >= self.loss_starts[name] for name in LOSS_TERMS}),
         )

@@ -94,3 +94,18 @@ def test_schedule_scale_must_be_auto_or_a_number() -> None:
     own = Schedule.build(ModelConfig(schedule_scale=0.1), DensityConfig(schedule_scale=0.01), RemovalConfig(),
                          100, 40.0)
     assert own.density.densify_from == 5
+
+
+def test_gaussian_dropout_lasts_the_whole_run_unless_it_is_told_to_stop() -> None:
+    paper = Schedule.build(ModelConfig(), DensityConfig(), RemovalConfig(), 1000, object_px=40.0)
+    assert paper.phase(0).gaussian_dropout and paper.phase(999).gaussian_dropout
+    faded = Schedule.build(ModelConfig(gaussian_dropout_until_fraction=0.7), DensityConfig(), RemovalConfig(), 1000,
+                           object_px=40.0)
+    assert faded.phase(699).gaussian_dropout and not faded.phase(700).gaussian_dropout
+    assert Schedule.from_dict(json.loads(json.dumps(faded.to_dict()))) == faded
+
+
+def test_poses_held_until_their_start_step() -> None:
+    s = Schedule.build(ModelConfig(pose_start_fraction=0.25), DensityConfig(), RemovalConfig(), 400, object_px=40.0)
+    assert not s.phase(99).moves("pose_rotation") and not s.phase(99).moves("pose_translation")
+    assert s.phase(99).moves("means") and s.phase(100).moves("pose_rotation") and s.phase(100).moves("pose_translation")

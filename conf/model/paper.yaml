@@ -40,6 +40,7 @@ lr:
   pose_translation_final: 1.0e-5
 instance_dropout: 0.6
 gaussian_dropout: 0.3
+gaussian_dropout_until_fraction: 1.0
 background: random
 loss:
   lambda_ssim: 0.2

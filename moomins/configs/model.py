@@ -117,6 +117,9 @@ class ModelConfig:
     surfels: SurfelConfig = field(default_factory=SurfelConfig)
     instance_dropout: float = 0.6  # r_j
     gaussian_dropout: float = 0.3  # r_i
+    # r_i applies until this fraction of the run, then no Gaussian dropout (1: the paper's constant
+    # rate). The fixed-point study of issue 11 found it moves the released GT poses most after L_m.
+    gaussian_dropout_until_fraction: float = 1.0
     background: str = "random"  # random | black | white
     # The surfels' shape (means, rotations, scales, opacities) is held fixed for this fraction of
     # the run while poses and albedo fit (0: the paper).

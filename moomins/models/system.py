@@ -189,7 +189,7 @@ class MooMInsSystem(L.LightningModule):
             self.reinitialise()
         # Blurred images are compared on every pixel; sharp ones on the pixels that can differ.
         support = None if phase.blur_px > 0.0 else batch.support()
-        rendered = self.render(batch.kept_index, dropout=True, diffuse_only=phase.diffuse_only, support=support)
+        rendered = self.render(batch.kept_index, dropout=phase.gaussian_dropout, diffuse_only=phase.diffuse_only, support=support)
         loss, weighted = self.loss(rendered, batch, phase)
         optimizer = self.optimizers()
         optimizer.zero_grad(set_to_none=True)

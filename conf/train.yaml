@@ -5,7 +5,7 @@
 defaults:
   - base_train
   - data: synthetic
-  - model: moomins
+  - model: staged  # the default: see conf/model/staged.yaml for the measurements behind it
   - rasterizer: auto
   - init: gt_noise
   - segmenter: gt

@@ -8,6 +8,7 @@ defaults:
   - override /data: synthetic
   - override /init: sfm
   - override /segmenter: classical
+  - override /model: moomins  # what the experiment was developed with (the default is staged since issue 11)
 
 tag: syn1
 data:

@@ -130,6 +130,7 @@ class ModelConfig:
     pose_start_fraction: float = 0.0
     # Before the first step, move each instance parallel to the image plane so that the object's
     # centre projects on its mask's centroid (moomins/init/priors/mask_centring.py; not in the paper).
+    # The initial evaluation ("init" in metrics.json) sees the centred poses.
     centre_on_masks: bool = False
     mask_band_px: int = 1  # L_m ignores this many px on both sides of mask boundaries (0: the paper)
     coarse_to_fine: CoarseToFineConfig = field(default_factory=CoarseToFineConfig)

@@ -18,7 +18,7 @@ from tests.conftest import compose_config
 
 def _fixed_point_cfg(scene_dir: Path, steps: int, *extra: str):  # noqa: ANN202
     return compose_config([
-        "+experiment=fixed_point", "data=bop", f"data.scene_dir={scene_dir}", f"trainer.max_steps={steps}",
+        "+experiment=fixed_point", "model=moomins", "data=bop", f"data.scene_dir={scene_dir}", f"trainer.max_steps={steps}",
         "rasterizer=cpu", "model.surfels.count=400", "trainer.enable_progress_bar=false",
         "callbacks.mesh_eval.enabled=false", *extra,
     ])
@@ -39,7 +39,8 @@ def test_the_protocol_holds_the_poses_then_releases_them_without_decay(tiny_die_
 
 def test_released_gt_poses_stay_near_the_truth(tiny_die_scene_dir: Path, tmp_path: Path) -> None:
     """A regression bound, not issue 11's criterion (MRE <= 0.3 deg 300 steps after the release),
-    which the default model does not meet: released at the starting pose rate (1e-3), the GT poses
+    which is not met. The joint model (model=moomins, the one the study was made with; the default
+    staged model's painted albedo gives 3.3 deg here): released at the starting pose rate (1e-3), the GT poses
     of this tiny scene (4 dice of ~25 px, 4 spp) walk to 1.9 deg in 150 steps (1.5 deg without
     Gaussian dropout), those of the demo scene to 0.75-0.93 deg in 100 (issue 11's note: the mask
     term and the Gaussian dropout move them most). The bound catches a convention error, which

@@ -36,7 +36,9 @@ def test_default_config_builds_every_callback_in_order(tiny_die_scene_dir: Path,
     system = _system(cfg, scene)
     assert isinstance(system.density, DensityStrategy) and isinstance(system.removal, RemovalStrategy)
     s = system.schedule.density
-    assert (s.densify_from, s.densify_until, s.densify_every, s.reset_every) == (50, 1500, 10, 300)
+    # the default model (staged) releases the shape at 60 % of the run: ADC's 2DGS schedule is
+    # scaled to the 1200 steps after it (500, 15000, 3000 of 30k x 0.04; intervals at their floors)
+    assert (s.offset, s.densify_from, s.densify_until, s.densify_every, s.reset_every) == (1800, 20, 600, 10, 200)
     assert system.density.config.mode == "multi_instance" and set(system.schedule.removal_steps) == {1500, 2100, 2700}
 
     standard_cfg = _cfg(tiny_die_scene_dir, "callbacks.adc.mode=standard", "trainer.enable_progress_bar=false",
@@ -74,7 +76,8 @@ def test_a_short_run_densifies_checks_instances_logs_images_and_writes_meshes(ti
     from moomins.pipeline import train_scene
 
     # Small everywhere: the system's steps dominate. Mesh accuracy is tested in tests/eval.
-    cfg = _cfg(tiny_die_scene_dir, "trainer.max_steps=12", "trainer.enable_progress_bar=false",
+    # model=moomins: the joint schedule densifies from step 0 (the default holds the shape for 60 %)
+    cfg = _cfg(tiny_die_scene_dir, "model=moomins", "trainer.max_steps=12", "trainer.enable_progress_bar=false",
                "model.surfels.count=200", "trainer.log_every_n_steps=2",
                # densify at step 10 (no opacity reset: the scaled interval is at least 200 steps)
                "callbacks.adc.schedule_scale=0.01",

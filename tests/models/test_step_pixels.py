@@ -34,7 +34,8 @@ def whole_image_loss(system, rendered, item) -> torch.Tensor:  # noqa: ANN001
     not cpu_available(), reason="the cpu rasterizer does not build here"))])
 def test_the_loss_on_the_pixel_domain_equals_the_whole_image_loss(tiny_die_scene_dir: Path, backend: str) -> None:
     cfg = compose_config(["data=bop", f"data.scene_dir={tiny_die_scene_dir}", "trainer.max_steps=10",
-                          f"rasterizer={backend}", "model.surfels.count=400", "model.mask_band_px=1"])
+                          f"rasterizer={backend}", "model=moomins", "model.surfels.count=400",
+                          "model.mask_band_px=1"])
     scene = load_scene(cfg.data)
     system = build_system(cfg, scene, INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
     item = InstanceDropoutDataset(scene, steps=10, instance_dropout=0.5, background="random", seed=3,

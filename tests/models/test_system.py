@@ -159,7 +159,7 @@ def test_the_staged_schedule_moves_only_what_each_phase_allows(tiny_die_scene_di
     # exponential decay to the staged final rate of 3e-5 (not the paper's 1e-5)
     assert math.isclose(rates(100)["pose_rotation"], 3e-5, rel_tol=1e-9)
     # the paper's schedule: everything moves from the first step
-    plain = build_system(_cfg(tiny_die_scene_dir, 100, "model.coarse_to_fine.sigma_rel=0"), scene,
+    plain = build_system(_cfg(tiny_die_scene_dir, 100, "model=moomins", "model.coarse_to_fine.sigma_rel=0"), scene,
                          INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
     plain_optimizer = plain.configure_optimizers()
     plain.optimizer_torch = lambda: plain_optimizer
@@ -184,7 +184,8 @@ def test_the_check_render_uses_no_dropout(tiny_die_scene_dir: Path) -> None:
 def test_a_run_resumes_from_its_checkpoint_after_the_surfels_grew(tiny_die_scene_dir: Path, tmp_path: Path) -> None:
     """ckpt_path=...: surfels (grown by ADC), poses, optimizer and callbacks' state come back;
     the resumed run keeps the first run's Init metrics."""
-    common = ("callbacks.mesh_eval.enabled=false", "callbacks.image_logging.enabled=false",
+    # model=moomins: densification from the start (the default holds the shape for 60 % of the run)
+    common = ("model=moomins", "callbacks.mesh_eval.enabled=false", "callbacks.image_logging.enabled=false",
               "callbacks.adc.grad_threshold=0.0", "callbacks.instance_removal.enabled=false")
     first = _cfg(tiny_die_scene_dir, 30, *common)  # the scaled schedule densifies at step 10
     scene = load_scene(first.data)

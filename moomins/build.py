@@ -37,6 +37,7 @@ from moomins.registry import SURFEL_INITIALISERS
 from moomins.scene import MultiInstanceScene
 from moomins.schedule import Schedule
 from moomins.strategy.density import DensityStrategy
+from moomins.strategy.depth_search import DepthSearchStrategy
 from moomins.strategy.removal import RemovalStrategy
 
 log = logging.getLogger("moomins")
@@ -61,9 +62,10 @@ def typical_instance_size_px(scene: MultiInstanceScene) -> float:
 
 def build_schedule(model: ModelConfig, callbacks: CallbacksConfig, max_steps: int,
                    scene: MultiInstanceScene) -> Schedule:
-    """The run's schedule from ``model``, ``callbacks.adc``, ``callbacks.instance_removal`` and
-    ``trainer.max_steps``."""
-    return Schedule.build(model, callbacks.adc, callbacks.instance_removal, max_steps, typical_instance_size_px(scene))
+    """The run's schedule from ``model``, ``callbacks.adc``, ``callbacks.instance_removal``,
+    ``callbacks.depth_search`` and ``trainer.max_steps``."""
+    return Schedule.build(model, callbacks.adc, callbacks.instance_removal, max_steps, typical_instance_size_px(scene),
+                          callbacks.depth_search)
 
 
 def build_surfels(init: Initialisation, surfel_cfg: SurfelConfig, channels: int, seed: int) -> CanonicalSurfels:
@@ -126,6 +128,8 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
         density=DensityStrategy(callbacks.adc, seed) if schedule.density is not None else None,
         removal=RemovalStrategy(callbacks.instance_removal, scene.image, scene.visible_masks, scene.amodal_masks,
                                 instance_ids=list(scene.instance_ids)) if callbacks.instance_removal.enabled else None,
+        depth_search=DepthSearchStrategy(callbacks.depth_search, scene.image, scene.visible_masks, scene.amodal_masks,
+                                         typical_instance_size_px(scene)) if schedule.depth_search_steps else None,
         # new surfels, or poses that the coarse phase moved: paint again when it ends
         painter=painter if painter is not None and (hull or schedule.translation_only) else None,
         hull=HullBuilder(scene, model.surfels, seed) if hull else None,

@@ -11,7 +11,8 @@ in pixels. After that everything that changes with the step is a function of the
   terms are on, and (:meth:`Schedule.learning_rate`) each group's learning rate, with the
   exponential decays over the run.
 * :meth:`Schedule.events` — what happens once ``step`` steps are done: density control gathers
-  statistics, densifies, resets opacities; robust instance removal checks; the coarse phase ends
+  statistics, densifies, resets opacities; robust instance removal checks; the instances' depths
+  are searched (:mod:`moomins.strategy.depth_search`); the coarse phase ends
   and the re-initialisers run (re-carve the geometry, re-paint the albedo). The strategies run
   right after the optimizer update that completes ``step``; the re-initialisers right before the
   next step renders.
@@ -30,7 +31,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Optional, Union
 
-from moomins.configs.callbacks import DensityConfig, RemovalConfig
+from moomins.configs.callbacks import DensityConfig, DepthSearchConfig, RemovalConfig
 from moomins.configs.model import ModelConfig
 from moomins.errors import ConfigError
 
@@ -132,6 +133,7 @@ class Events:
     prune_big: bool  # ... pruning world- and screen-size giants too (after the first opacity reset)
     opacity_reset: bool
     removal_check: bool  # robust instance removal evaluates every active instance
+    depth_search: bool  # every active instance's depth is searched by render and compare
     reinitialise: bool  # the coarse phase has ended: re-carve / re-paint before the next step
 
 
@@ -157,11 +159,13 @@ def scaled_density_steps(adc: DensityConfig, steps: int, model: ModelConfig, off
     )
 
 
-def removal_steps(config: RemovalConfig, max_steps: int) -> tuple[int, ...]:
-    """The steps (1..max_steps) at which a removal check runs: fractions of the run plus explicit steps."""
+def fraction_steps(config: Union[RemovalConfig, DepthSearchConfig], max_steps: int) -> tuple[int, ...]:
+    """The steps (1..max_steps) of a strategy that runs at fractions of the run (``at_fractions``)
+    and at explicit steps (``steps``): instance removal's checks, the depth searches."""
     steps = {int(round(float(f) * max_steps)) for f in config.at_fractions}
     steps |= {int(s) for s in config.steps}
     return tuple(sorted(s for s in steps if 0 < s <= max_steps))
+
 
 
 @dataclass(frozen=True)
@@ -182,11 +186,13 @@ class Schedule:
     density: Optional[DensitySteps]  # None: density control is off
     removal_steps: tuple[int, ...]
     removal_every: int  # 0: only at removal_steps
+    depth_search_steps: tuple[int, ...] = ()
 
     @classmethod
     def build(cls, model: ModelConfig, adc: DensityConfig, removal: RemovalConfig, max_steps: int,
-              object_px: float) -> "Schedule":
-        """The schedule of a run of ``max_steps`` steps on instances ``object_px`` pixels across."""
+              object_px: float, depth_search: Optional[DepthSearchConfig] = None) -> "Schedule":
+        """The schedule of a run of ``max_steps`` steps on instances ``object_px`` pixels across
+        (``depth_search`` None or disabled: no depth searches)."""
         scale = schedule_scale(model.schedule_scale, model.reference_steps, max_steps, "model")
         c2f = model.coarse_to_fine
         blur_until = int(round(float(c2f.until_fraction) * max_steps))
@@ -215,8 +221,10 @@ class Schedule:
                       "pose_rotation": (lr.pose_rotation, lr.pose_rotation_final),
                       "pose_translation": (lr.pose_translation, lr.pose_translation_final)},
             density=density,
-            removal_steps=removal_steps(removal, max_steps) if removal.enabled else (),
+            removal_steps=fraction_steps(removal, max_steps) if removal.enabled else (),
             removal_every=int(removal.every_n_steps) if removal.enabled else 0,
+            depth_search_steps=fraction_steps(depth_search, max_steps)
+            if depth_search is not None and depth_search.enabled else (),
         )
 
     def phase(self, step: int) -> Phase:
@@ -261,6 +269,7 @@ class Schedule:
         return Events(
             step=int(step), gather=gather, densify=densify, prune_big=prune_big, opacity_reset=reset,
             removal_check=step in self.removal_steps or (every > 0 and step > 0 and step % every == 0),
+            depth_search=step in self.depth_search_steps,
             reinitialise=step == self.reinitialise_step,
         )
 
@@ -274,9 +283,10 @@ class Schedule:
         values = dict(values)
         values["density"] = None if values["density"] is None else DensitySteps(**values["density"])
         values["removal_steps"] = tuple(values["removal_steps"])
+        values["depth_search_steps"] = tuple(values.get("depth_search_steps", ()))  # runs before it existed
         values["lr_decay"] = {k: (float(v[0]), float(v[1])) for k, v in values["lr_decay"].items()}
         return cls(**values)
 
 
-__all__ = ["Schedule", "Phase", "Events", "LossTerms", "DensitySteps", "scaled_density_steps", "removal_steps",
+__all__ = ["Schedule", "Phase", "Events", "LossTerms", "DensitySteps", "scaled_density_steps", "fraction_steps",
            "coarse_to_fine_sigma", "exponential_lr", "schedule_scale", "SHAPE_GROUPS", "POSE_GROUPS", "LOSS_TERMS"]

@@ -1,6 +1,6 @@
 """The ``callbacks`` group: the training loop's strategies and the run's callbacks, with their defaults.
 
-``adc`` and ``instance_removal`` configure the strategies the training step calls after every
+``adc``, ``instance_removal`` and ``depth_search`` configure the strategies the training step calls after every
 optimizer update (:mod:`moomins.strategy`); the rest configure Lightning callbacks
 (:mod:`moomins.callbacks`). ``conf/callbacks/default.yaml`` starts from :class:`CallbacksConfig`.
 """
@@ -54,6 +54,24 @@ class RemovalConfig:
 
 
 @dataclass
+class DepthSearchConfig:
+    """``callbacks.depth_search``: each instance's depth by render and compare (:mod:`moomins.strategy.depth_search`)."""
+
+    enabled: bool = True
+    # of trainer.max_steps; 1.0 is after the last update, before the final evaluation. Measured on
+    # finished 1200-step runs (issue 11): one search at the end takes die40 MTE 19.6 -> 14.7 mm
+    # (demo 9.9 -> 9.4); a second round right after moves nothing more.
+    at_fractions: list[float] = field(default_factory=lambda: [0.8, 1.0])
+    steps: list[int] = field(default_factory=list)  # and at these absolute steps
+    # candidate depths t_z x (1 + s), s on an even grid over [-span, span]: the staged schedule's
+    # instances end with depth ratios scattered by 2.5-3 % (std), so +-4 % holds all but outliers
+    span: float = 0.04
+    candidates: int = 9  # odd, so that the current depth (s = 0) is one of them
+    margin_rel: float = 0.15  # a cell reaches this x the typical instance size (px) past its mask
+    mask_weight: float = 1.0  # weight of |alpha - M_v| beside the colour L1 in a cell's error
+
+
+@dataclass
 class EvaluationConfig:
     """``callbacks.evaluation``."""
 
@@ -89,10 +107,11 @@ class CallbacksConfig:
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
     adc: DensityConfig = field(default_factory=DensityConfig)
     instance_removal: RemovalConfig = field(default_factory=RemovalConfig)
+    depth_search: DepthSearchConfig = field(default_factory=DepthSearchConfig)
     mesh_eval: MeshEvalConfig = field(default_factory=MeshEvalConfig)
     image_logging: ImageLoggingConfig = field(default_factory=ImageLoggingConfig)
     progress_bar: bool = True  # step, loss, surfels, MRE (needs trainer.enable_progress_bar)
 
 
-__all__ = ["CallbacksConfig", "DensityConfig", "RemovalConfig", "EvaluationConfig", "MeshEvalConfig",
+__all__ = ["CallbacksConfig", "DensityConfig", "RemovalConfig", "DepthSearchConfig", "EvaluationConfig", "MeshEvalConfig",
            "ImageLoggingConfig"]

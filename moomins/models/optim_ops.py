@@ -216,6 +216,15 @@ def reset_pose(poses: InstancePoses, optimizer: Optional[torch.optim.Optimizer],
                 entry[j] = 0.0
 
 
+def set_translations(poses: InstancePoses, t_scaled: Tensor) -> None:
+    """Give every instance the translation ``t_scaled`` (J,3), in the units of ``poses.trans``
+    (scene units / ``trans_scale``). Adam's moments are left as they are: the callers move poses by
+    small amounts (:mod:`moomins.strategy.depth_search`), where the gradients' statistics still hold;
+    a pose replaced outright goes through :func:`reset_pose`."""
+    with torch.no_grad():
+        poses.trans.copy_(t_scaled.to(poses.trans))
+
+
 def match_state_layouts(optimizer: torch.optim.Optimizer) -> int:
     """Give every per-element state tensor (Adam's moments) its parameter's memory layout; returns how
     many were copied.
@@ -249,5 +258,5 @@ def check_aligned(surfels: CanonicalSurfels, optimizer: torch.optim.Optimizer) -
                 raise AssertionError(f"state {name}.{key} has shape {tuple(entry.shape)}, param {tuple(param.shape)}")
 
 
-__all__ = ["duplicate", "split", "remove", "reset_opacity", "replace_all", "remove_instances", "reset_pose",
+__all__ = ["duplicate", "split", "remove", "reset_opacity", "replace_all", "remove_instances", "reset_pose", "set_translations",
            "check_aligned", "match_state_layouts", "parameter_group", "SPLIT_CHILDREN", "SPLIT_SCALE_DIVISOR"]

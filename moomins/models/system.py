@@ -9,7 +9,8 @@ Optimisation is manual with ONE Adam whose parameter groups carry their own lear
 training step). What a step uses (blur, frozen groups, warm-up, loss terms, learning rates) and
 what happens between steps comes from the run's :class:`~moomins.schedule.Schedule`. After the
 optimizer update the strategies run in this order (:meth:`MooMInsSystem.after_update`): density
-control (it changes N), then robust instance removal (:mod:`moomins.strategy`); before a step
+control (it changes N), robust instance removal, then the depth search of the instances that
+remain (:mod:`moomins.strategy`); before a step
 renders, the re-initialisers (:mod:`moomins.models.reinitialisers`). Every change of parameters
 or optimizer state between steps goes through :mod:`moomins.models.optim_ops`. The strategies'
 state and the Gaussian-dropout generator are part of the checkpoint. A step whose loss or any
@@ -50,6 +51,7 @@ from moomins.models.surfels import PARAMETER_NAMES, CanonicalSurfels
 from moomins.rasterizers import RasterInputs, RasterOutput, get_rasterizer
 from moomins.schedule import Events, Phase, Schedule
 from moomins.strategy.density import DensityState, DensityStrategy, RenderInfo
+from moomins.strategy.depth_search import DepthSearchState, DepthSearchStrategy
 from moomins.strategy.removal import RemovalState, RemovalStrategy, removal_scalars
 
 log = logging.getLogger("moomins")
@@ -94,7 +96,7 @@ class MooMInsSystem(L.LightningModule):
         rasterizer: a backend name (``rasterizer.name``).
         seed: the run's seed (the Gaussian-dropout generator starts at seed + 17).
         near, far: clipping planes (default: half the nearest, 100x the farthest instance depth).
-        density, removal: the strategies (None: off).
+        density, removal, depth_search: the strategies (None: off).
         painter, hull: the re-initialisers the schedule's ``reinitialise`` event runs (None: none).
     """
 
@@ -115,6 +117,7 @@ class MooMInsSystem(L.LightningModule):
         far: Optional[float] = None,
         density: Optional[DensityStrategy] = None,
         removal: Optional[RemovalStrategy] = None,
+        depth_search: Optional[DepthSearchStrategy] = None,
         painter: Optional[AlbedoPainter] = None,
         hull: Optional[HullBuilder] = None,
     ) -> None:
@@ -142,6 +145,8 @@ class MooMInsSystem(L.LightningModule):
         self.density, self.removal = density, removal
         self.density_state: Optional[DensityState] = density.initialize_state(surfels.n) if density else None
         self.removal_state: Optional[RemovalState] = removal.initialize_state() if removal else None
+        self.depth_search = depth_search
+        self.depth_search_state: Optional[DepthSearchState] = depth_search.initialize_state() if depth_search else None
         self.painter, self.hull = painter, hull
 
     # ----------------------------------------------------------------------------- rendering
@@ -292,7 +297,8 @@ class MooMInsSystem(L.LightningModule):
 
     def after_update(self, events: Events, rendered: Rendering) -> None:
         """What the schedule asks once ``events.step`` steps are done, in this order: density
-        control (it reads this step's positional gradients and changes N), then instance removal."""
+        control (it reads this step's positional gradients and changes N), instance removal, then
+        the depth search of the instances still active."""
         if self.density is not None and self.density_state is not None:
             info = RenderInfo.of(rendered.raster, rendered.scene, self.surfels.n, self.K, self.width, self.height)
             change = self.density.step_post_backward(self.surfels, self.optimizer_torch(), self.density_state,
@@ -303,6 +309,10 @@ class MooMInsSystem(L.LightningModule):
                                                   self.poses.active.detach().cpu().bool())
             decision = self.removal.step_post_backward(self.poses, self.removal_state, events.step, errors)
             self.log_scalars(removal_scalars(decision, errors, self.poses), events.step)
+        if self.depth_search is not None and self.depth_search_state is not None and events.depth_search:
+            result = self.depth_search.step_post_backward(self.poses, self.depth_search_state, events.step,
+                                                          lambda kept: self.check_render(kept, events.step))
+            self.log_scalars(result.scalars(), events.step)
 
     def _compose_active(self) -> ComposedScene:
         """G_multi of all active instances, without dropout."""
@@ -362,6 +372,7 @@ class MooMInsSystem(L.LightningModule):
             "dropout_generator": self._dropout_generator.get_state(),
             "density": None if self.density_state is None else self.density_state.to_dict(),
             "removal": None if self.removal_state is None else self.removal_state.to_dict(),
+            "depth_search": None if self.depth_search_state is None else self.depth_search_state.to_dict(),
             "extent": float(self.extent),  # the hull re-initialiser changes it
             "nonfinite_steps": int(self.nonfinite_steps), "nonfinite_in_a_row": int(self.nonfinite_in_a_row),
         }
@@ -374,6 +385,8 @@ class MooMInsSystem(L.LightningModule):
             self.density_state = DensityState.from_dict(saved["density"])
         if saved.get("removal") is not None and self.removal is not None:
             self.removal_state = RemovalState.from_dict(saved["removal"])
+        if saved.get("depth_search") is not None and self.depth_search is not None:
+            self.depth_search_state = DepthSearchState.from_dict(saved["depth_search"])
         if saved.get("extent") is not None:
             self.extent = float(saved["extent"])
         self.nonfinite_steps = int(saved.get("nonfinite_steps", 0))

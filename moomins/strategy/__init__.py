@@ -8,7 +8,8 @@ changes parameters and optimizer state only through :mod:`moomins.models.optim_o
 | --- | --- |
 | ``density`` | multi-instance adaptive density control (Eq. tau_new), ``DensityStrategy`` |
 | ``removal`` | robust instance removal (Eq. robust median), ``RemovalStrategy`` |
+| ``depth_search`` | each instance's depth by render and compare (moomins), ``DepthSearchStrategy`` |
 
-The system calls them after every optimizer update in a fixed order (density control, then
-removal) on the events of :mod:`moomins.schedule`.
+The system calls them after every optimizer update in a fixed order (density control, removal,
+then the depth search) on the events of :mod:`moomins.schedule`.
 """

@@ -8,7 +8,7 @@ import torch
 from moomins.configs.callbacks import RemovalConfig
 from moomins.configs.store import to_schema
 from moomins.models.poses import InstancePoses
-from moomins.schedule import removal_steps
+from moomins.schedule import fraction_steps
 from moomins.strategy.removal import RemovalState, RemovalStrategy, per_instance_errors, robust_sigma, select_removals
 
 
@@ -80,10 +80,10 @@ def test_strategy_removes_permanently_records_errors_and_respects_the_cap_over_c
     config = RemovalConfig(at_fractions=[0.5, 0.7, 0.9])
     strategy = RemovalStrategy(config, image=np.zeros((4, 4, 1)), visible=empty, amodal=empty)
     state = strategy.initialize_state()
-    assert set(removal_steps(config, 100)) == {50, 70, 90}
+    assert set(fraction_steps(config, 100)) == {50, 70, 90}
     system = _Holder(J)
     for step in range(1, 101):
-        if step in removal_steps(config, 100):
+        if step in fraction_steps(config, 100):
             strategy.step_post_backward(system.poses, state, step, errors_of(system.poses.active.clone()))
     assert len(calls) == 3
     assert system.poses.active.tolist() == [True, False, True, True, False, True, True, True, True, True]
@@ -102,7 +102,7 @@ def test_strategy_removes_permanently_records_errors_and_respects_the_cap_over_c
 def test_config_and_steps() -> None:
     cfg = to_schema({"at_fractions": [0.5, 1.0], "steps": [7], "threshold_sigma": 3}, RemovalConfig,
                     "callbacks.instance_removal")
-    assert set(removal_steps(cfg, 200)) == {7, 100, 200} and cfg.threshold_sigma == 3
+    assert set(fraction_steps(cfg, 200)) == {7, 100, 200} and cfg.threshold_sigma == 3
     try:
         to_schema({"treshold": 2}, RemovalConfig, "callbacks.instance_removal")
     except Exception as error:  # noqa: BLE001

@@ -38,6 +38,7 @@ from moomins.scene import MultiInstanceScene
 from moomins.schedule import Schedule
 from moomins.strategy.density import DensityStrategy
 from moomins.strategy.depth_search import DepthSearchStrategy
+from moomins.strategy.recovery import PoseRecovery
 from moomins.strategy.removal import RemovalStrategy
 
 log = logging.getLogger("moomins")
@@ -130,6 +131,8 @@ def build_system(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisatio
                                 instance_ids=list(scene.instance_ids)) if callbacks.instance_removal.enabled else None,
         depth_search=DepthSearchStrategy(callbacks.depth_search, scene.image, scene.visible_masks, scene.amodal_masks,
                                          typical_instance_size_px(scene)) if schedule.depth_search_steps else None,
+        recovery=PoseRecovery(callbacks.pose_recovery, scene.image, scene.visible_masks, scene.K)
+        if callbacks.pose_recovery.enabled and callbacks.instance_removal.enabled else None,
         # new surfels, or poses that the coarse phase moved: paint again when it ends
         painter=painter if painter is not None and (hull or schedule.translation_only) else None,
         hull=HullBuilder(scene, model.surfels, seed) if hull else None,

@@ -72,6 +72,27 @@ class DepthSearchConfig:
 
 
 @dataclass
+class RecoveryConfig:
+    """``callbacks.pose_recovery``: a second chance for the instances robust removal flags, by a
+    search of their rotation over SO(3) (:mod:`moomins.strategy.recovery`)."""
+
+    enabled: bool = True
+    views: int = 48  # object directions turned to the camera (a Fibonacci sphere) ...
+    inplane: int = 12  # ... x in-plane angles: 576 coarse candidates, about 30 degrees apart
+    coarse_surfels: int = 3000  # the most opaque surfels render the coarse grid (scales grown to match)
+    crop_px: int = 40  # the crop's longer side after resampling
+    margin_rel: float = 0.25  # the crop extends this x the instance size past its mask
+    # coarse candidates refined: the coarse grid's ranking (few surfels) is noisy; with 3, a 24 x 8 grid
+    # missed a 120-degree turn of a test object that 12 x 6 and 48 x 12 found (tests/strategy/test_recovery.py)
+    top_k: int = 4
+    refine_deg: float = 8.0  # the pattern search's first step; halved down to ...
+    refine_min_deg: float = 0.5
+    mask_weight: float = 1.0  # weight of |alpha - M_v| beside the colour L1
+    # the best rotation replaces the current one only if its error is below this x the current's
+    accept: float = 0.8
+
+
+@dataclass
 class EvaluationConfig:
     """``callbacks.evaluation``."""
 
@@ -108,10 +129,11 @@ class CallbacksConfig:
     adc: DensityConfig = field(default_factory=DensityConfig)
     instance_removal: RemovalConfig = field(default_factory=RemovalConfig)
     depth_search: DepthSearchConfig = field(default_factory=DepthSearchConfig)
+    pose_recovery: RecoveryConfig = field(default_factory=RecoveryConfig)
     mesh_eval: MeshEvalConfig = field(default_factory=MeshEvalConfig)
     image_logging: ImageLoggingConfig = field(default_factory=ImageLoggingConfig)
     progress_bar: bool = True  # step, loss, surfels, MRE (needs trainer.enable_progress_bar)
 
 
-__all__ = ["CallbacksConfig", "DensityConfig", "RemovalConfig", "DepthSearchConfig", "EvaluationConfig", "MeshEvalConfig",
+__all__ = ["CallbacksConfig", "DensityConfig", "RemovalConfig", "DepthSearchConfig", "RecoveryConfig", "EvaluationConfig", "MeshEvalConfig",
            "ImageLoggingConfig"]

@@ -20,7 +20,9 @@ the run (:class:`TrainingDiverged`).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import math
 from dataclasses import dataclass
 from typing import Any, Optional
 
@@ -52,6 +54,7 @@ from moomins.rasterizers import RasterInputs, RasterOutput, get_rasterizer
 from moomins.schedule import Events, Phase, Schedule
 from moomins.strategy.density import DensityState, DensityStrategy, RenderInfo
 from moomins.strategy.depth_search import DepthSearchState, DepthSearchStrategy
+from moomins.strategy.recovery import PoseRecovery
 from moomins.strategy.removal import RemovalState, RemovalStrategy, removal_scalars
 
 log = logging.getLogger("moomins")
@@ -97,6 +100,7 @@ class MooMInsSystem(L.LightningModule):
         seed: the run's seed (the Gaussian-dropout generator starts at seed + 17).
         near, far: clipping planes (default: half the nearest, 100x the farthest instance depth).
         density, removal, depth_search: the strategies (None: off).
+        recovery: the rotation search that gives removal's outliers a second chance (None: off).
         painter, hull: the re-initialisers the schedule's ``reinitialise`` event runs (None: none).
     """
 
@@ -118,6 +122,7 @@ class MooMInsSystem(L.LightningModule):
         density: Optional[DensityStrategy] = None,
         removal: Optional[RemovalStrategy] = None,
         depth_search: Optional[DepthSearchStrategy] = None,
+        recovery: Optional[PoseRecovery] = None,
         painter: Optional[AlbedoPainter] = None,
         hull: Optional[HullBuilder] = None,
     ) -> None:
@@ -146,6 +151,7 @@ class MooMInsSystem(L.LightningModule):
         self.density_state: Optional[DensityState] = density.initialize_state(surfels.n) if density else None
         self.removal_state: Optional[RemovalState] = removal.initialize_state() if removal else None
         self.depth_search = depth_search
+        self.recovery = recovery
         self.depth_search_state: Optional[DepthSearchState] = depth_search.initialize_state() if depth_search else None
         self.painter, self.hull = painter, hull
 
@@ -164,14 +170,20 @@ class MooMInsSystem(L.LightningModule):
         """Rasterise G_multi once (albedo + roughness as features) and shade it (deferred), on every
         pixel, or (``support`` (H,W) bool: where the targets' masks lie) on the domain of the pixels
         that are rendered or in the support."""
-        scene = self.compose(kept_index, dropout)
+        return self.render_scene(self.compose(kept_index, dropout), self.K, self.width, self.height, diffuse_only,
+                                 support)
+
+    def render_scene(self, scene: ComposedScene, K: Tensor, width: int, height: int, diffuse_only: bool,
+                     support: Optional[Tensor] = None) -> Rendering:
+        """:meth:`render` of a composed scene seen by the camera ``K``, ``width`` x ``height`` (the
+        system's own, or a crop's: :mod:`moomins.strategy.recovery`)."""
         channels = scene.albedo.shape[1]
         features = torch.cat([scene.albedo, scene.roughness], dim=-1)
-        inputs = RasterInputs(scene.means, scene.quats, scene.scales, scene.opacities, features, self.K,
-                              self.width, self.height, background=None, near=self.near, far=self.far)
+        inputs = RasterInputs(scene.means, scene.quats, scene.scales, scene.opacities, features, K,
+                              width, height, background=None, near=self.near, far=self.far)
         out = inputs.render(self.rasterize)
         if support is None:
-            pixels = PixelDomain.everywhere(self.height, self.width, self.K.device)
+            pixels = PixelDomain.everywhere(height, width, K.device)
         else:
             pixels = PixelDomain.of((out.alpha.detach()[..., 0] > 0) | support)
         rendered = Rendering(raster=out, scene=scene, pixels=pixels, gbuffer={}, c_pre=out.features,
@@ -184,7 +196,7 @@ class MooMInsSystem(L.LightningModule):
             alpha=rendered.on_pixels("alpha"),
             normal=rendered.on_pixels("normal"),
             depth=rendered.on_pixels("depth"),
-            K=self.K,
+            K=K,
             diffuse_only=diffuse_only,
         )
         rendered.c_pre, rendered.shading = shaded["color"], shaded
@@ -197,6 +209,41 @@ class MooMInsSystem(L.LightningModule):
             rendered = self.render(kept_index.to(self.K.device), dropout=False,
                                    diffuse_only=self.schedule.phase(step).diffuse_only)
         return rendered.image(), rendered.raster
+
+    def render_object(self, R: Tensor, t: Tensor, K: Tensor, width: int, height: int,
+                      coarse: bool) -> tuple[Tensor, Tensor]:
+        """(C_pre (h,w,C), alpha (h,w,1)) of the canonical object at the poses R (Q,3,3), t (Q,3) (not
+        the instances'), seen by the camera ``K`` (a crop's), without dropout, diffuse only. ``coarse``:
+        only the recovery's ``coarse_surfels`` most opaque surfels, their scales grown by sqrt(N / kept)
+        so that they cover about the same area."""
+        surf = self.surfels.activated()
+        limit = int(self.recovery.config.coarse_surfels) if self.recovery is not None else 0
+        if coarse and 0 < limit < surf.means.shape[0]:
+            keep = torch.zeros(surf.means.shape[0], dtype=torch.bool, device=surf.means.device)
+            keep[torch.topk(surf.opacities.detach(), limit).indices] = True
+            grown = dataclasses.replace(surf, scales=surf.scales * math.sqrt(surf.means.shape[0] / limit))
+            surf = grown.subset(keep)
+        scene = compose_instances(surf, R.to(self.K), t.to(self.K), torch.arange(R.shape[0], device=self.K.device))
+        # diffuse only: the specular light's pre-filtered maps are built anew on every render, and the
+        # search renders several hundred times (a 31 x 33 crop of 1200 surfels: 2.6 ms diffuse, 15 ms
+        # with the specular term, this 2-core machine)
+        rendered = self.render_scene(scene, K.to(self.K), int(width), int(height), diffuse_only=True)
+        return rendered.image().detach().cpu(), rendered.raster.alpha.detach().cpu()
+
+    def recover_instance(self, j: int, step: int) -> bool:
+        """Search instance ``j``'s rotation (:mod:`moomins.strategy.recovery`); True when a better
+        one replaced it (its pose moments zeroed)."""
+        if self.recovery is None:
+            return False
+        R, t = self.poses.matrices()
+        with torch.no_grad():
+            result = self.recovery.search(self.render_object, j, R[j].detach().cpu(), t[j].detach().cpu())
+        log.info("pose recovery of instance %d at step %d: error %.4f at its rotation, %.4f at the best of the "
+                 "search (%d renders, %.1f s)%s", j, step, result.current_error, result.error, result.renders,
+                 result.seconds, ": replaced" if result.accepted else ": kept")
+        if result.accepted:
+            optim_ops.reset_pose(self.poses, self.optimizer_torch(), j, result.R.to(self.K), t[j].detach())
+        return result.accepted
 
     # ------------------------------------------------------------------------------ training
     def training_step(self, batch: MaskedTargets, batch_idx: int) -> Tensor:
@@ -307,7 +354,8 @@ class MooMInsSystem(L.LightningModule):
         if self.removal is not None and self.removal_state is not None and events.removal_check:
             errors = self.removal.instance_errors(lambda kept: self.check_render(kept, events.step),
                                                   self.poses.active.detach().cpu().bool())
-            decision = self.removal.step_post_backward(self.poses, self.removal_state, events.step, errors)
+            recover = None if self.recovery is None else (lambda j: self.recover_instance(j, events.step))
+            decision = self.removal.step_post_backward(self.poses, self.removal_state, events.step, errors, recover)
             self.log_scalars(removal_scalars(decision, errors, self.poses), events.step)
         if self.depth_search is not None and self.depth_search_state is not None and events.depth_search:
             result = self.depth_search.step_post_backward(self.poses, self.depth_search_state, events.step,

@@ -54,6 +54,7 @@ class RemovalDecision:
     threshold: float
     outliers: list[int] = field(default_factory=list)
     removed: list[int] = field(default_factory=list)
+    recovered: list[int] = field(default_factory=list)  # outliers the pose recovery gave a better pose: kept
 
 
 @dataclass
@@ -174,15 +175,21 @@ class RemovalStrategy:
         errors[kept] = per_instance_errors(check.estimate, check.targets.target, self.visible, kept).float()
         return errors
 
-    def step_post_backward(self, poses: InstancePoses, state: RemovalState, step: int,
-                           errors: Tensor) -> RemovalDecision:
-        """Record the check's ``errors`` (J,) (:meth:`instance_errors`), remove the outliers, log."""
+    def step_post_backward(self, poses: InstancePoses, state: RemovalState, step: int, errors: Tensor,
+                           recover: Optional[Callable[[int], bool]] = None) -> RemovalDecision:
+        """Record the check's ``errors`` (J,) (:meth:`instance_errors`), remove the outliers, log.
+
+        ``recover(j)`` (:meth:`MooMInsSystem.recover_instance`) is tried on every outlier first: one
+        it gives a better pose is kept, not removed (issue 12: a second chance, not only removal)."""
         active = poses.active.detach().cpu().bool()
         errors = errors.detach().cpu().double().numpy()
         evaluated = active.numpy() & np.isfinite(errors)
         state.errors[evaluated] = errors[evaluated]
         decision = select_removals(errors, evaluated, self.J, int((~active).sum()),
                                    self.config.threshold_sigma, self.config.max_fraction)
+        if recover is not None:
+            decision.recovered = [j for j in decision.outliers if recover(j)]
+            decision.removed = [j for j in decision.removed if j not in decision.recovered]
         if decision.removed:
             optim_ops.remove_instances(poses, decision.removed)
             state.removed.extend(decision.removed)
@@ -191,7 +198,10 @@ class RemovalStrategy:
         return decision
 
     def _report(self, step: int, decision: RemovalDecision, errors: np.ndarray) -> None:
-        skipped = len(decision.outliers) - len(decision.removed)
+        skipped = len(decision.outliers) - len(decision.removed) - len(decision.recovered)
+        if decision.recovered:
+            log.info("instance removal at step %d: %s recovered by the pose search, kept", step,
+                     ", ".join(f"mask {self.instance_ids[j]}" for j in decision.recovered))
         if decision.removed:
             listing = ", ".join(f"mask {self.instance_ids[j]} (e_q {errors[j]:.4f})" for j in decision.removed)
             log.info("instance removal at step %d: sigma_r %.4f, threshold %.4f; removed %s%s", step,

@@ -99,6 +99,25 @@ def test_strategy_removes_permanently_records_errors_and_respects_the_cap_over_c
     assert [d.removed for _, d in again.decisions] == [d.removed for _, d in state.decisions]
 
 
+def test_an_outlier_the_pose_recovery_fixes_is_kept() -> None:
+    J = 10
+    empty = np.zeros((J, 4, 4), bool)
+    strategy = RemovalStrategy(RemovalConfig(), image=np.zeros((4, 4, 1)), visible=empty, amodal=empty)
+    state, holder = strategy.initialize_state(), _Holder(J)
+    errors = torch.full((J,), 0.1)
+    errors[[2, 6]] = torch.tensor([0.9, 0.8])
+    tried: list[int] = []
+
+    def recover(j: int) -> bool:
+        tried.append(j)
+        return j == 2  # a better pose was found for instance 2 only
+
+    decision = strategy.step_post_backward(holder.poses, state, 5, errors, recover)
+    assert tried == [2, 6] and decision.recovered == [2] and decision.removed == [6]
+    assert bool(holder.poses.active[2]) and not bool(holder.poses.active[6]) and state.removed == [6]
+    assert RemovalState.from_dict(state.to_dict()).decisions[0][1].recovered == [2]
+
+
 def test_config_and_steps() -> None:
     cfg = to_schema({"at_fractions": [0.5, 1.0], "steps": [7], "threshold_sigma": 3}, RemovalConfig,
                     "callbacks.instance_removal")

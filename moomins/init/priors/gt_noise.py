@@ -40,6 +40,10 @@ class GtNoiseOptions:
     # after 600 steps; a 40-dice 640x480 scene (other print, light, distance) 1.27 vs 4.18 deg
     # after 1200 steps (at 1.0 the poses reach 3.3 deg, then drift once the shape is released).
     radius_scale: float = 0.85
+    # wrong initial poses on purpose (a test of robust removal and the pose recovery): this many
+    # instances, drawn with the seed, get their rotation turned by a further outlier_deg degrees
+    outliers: int = 0
+    outlier_deg: float = 120.0
 
 
 def perturb_poses(
@@ -113,8 +117,24 @@ def gt_noise_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any] | 
         raise ConfigError(f"init.rot_deg and init.trans must be >= 0, got {options.rot_deg}, {trans}")
     R, t = perturb_poses(np.asarray(scene.gt_R, float), np.asarray(scene.gt_t, float),
                          options.rot_deg, trans, seed)
+    outliers = turn_outliers(R, options.outliers, options.outlier_deg, seed)
     radius = _sphere_radius(scene, t, options)
     return Initialisation(
         R=R, t=t, geometry="sphere", radius=radius, center=np.zeros(3), units=scene.units,
-        report={"name": "gt_noise", "rot_deg": options.rot_deg, "trans": float(trans), "radius": radius},
+        report={"name": "gt_noise", "rot_deg": options.rot_deg, "trans": float(trans), "radius": radius,
+                "outliers": outliers},
     )
+
+
+def turn_outliers(R: np.ndarray, count: int, degrees: float, seed: int) -> list[int]:
+    """Turn ``count`` instances of R (J,3,3), drawn with ``seed``, by exactly ``degrees`` more (in place,
+    random axes); returns their indices."""
+    if not 0 <= int(count) <= R.shape[0]:
+        raise ConfigError(f"init.outliers must be between 0 and the {R.shape[0]} instances, got {count}")
+    if int(count) == 0:
+        return []
+    generator = torch.Generator().manual_seed(int(seed) + 101)
+    chosen = torch.randperm(R.shape[0], generator=generator)[: int(count)].sort().values
+    turns = random_rotations_exact_angle(int(count), float(degrees), generator=generator).double().numpy()
+    R[chosen.numpy()] = turns @ R[chosen.numpy()]
+    return chosen.tolist()

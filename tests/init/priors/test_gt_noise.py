@@ -80,3 +80,16 @@ def test_the_defaults_are_the_schemas_and_the_composed_config_gives_the_same_pos
         gt_noise_initialisation(scene, {"rot": 5.0})
     with pytest.raises(ConfigError, match="init.trans must be float, got 'far'"):
         gt_noise_initialisation(scene, {"trans": "far"})
+
+
+def test_outliers_are_turned_by_exactly_their_angle_and_reported() -> None:
+    from moomins.init.priors.gt_noise import turn_outliers
+
+    R = np.repeat(np.eye(3)[None], 6, axis=0)
+    chosen = turn_outliers(R, 2, 120.0, seed=4)
+    assert len(chosen) == 2 and chosen == sorted(chosen)
+    angles = rotation_angle_deg(R)
+    assert np.allclose(angles[chosen], 120.0, atol=1e-4)
+    assert np.allclose(np.delete(angles, chosen), 0.0)
+    with pytest.raises(ConfigError, match="init.outliers"):
+        turn_outliers(R, 7, 120.0, seed=0)

@@ -12,17 +12,21 @@ of one object on it. The algorithm:
    darker than the background whose chromaticity distance is small is rejected unless it lies
    inside an object's filled region.
 3. **Morphology.** Opening removes speckles of render or sensor noise, closing bridges thin
-   gaps inside an object, holes (dark ink, a specular patch matching the support) are filled.
+   gaps inside an object, small holes (a specular speck matching the support) are filled; large
+   ones (the support seen through a nut or between parts) stay open for step 5.
 4. **Boundary refinement.** Pixels on a silhouette mix object and support colours; their mixing
    fraction is estimated from the colour of the object just inside and of the background model,
    and a pixel belongs to the object when the object covers at least half of it. This matches
    the point-sampled masks of a renderer and the half-pixel a threshold would add outside.
-5. **Instances.** Connected components; a component much larger than the typical instance or
-   far from convex (touching instances) is split by a watershed on its distance transform,
-   seeded at distance maxima at least about one instance radius apart. Components much smaller
-   than the typical instance are fragments: rejected and reported.
+5. **Instances.** Connected components, completed by the pixels inside their hull that differ
+   from the support; a component much larger than the typical instance or far from convex
+   (touching instances) is split by a watershed on the distance transform of its core, the
+   over-split parts merged back and each part completed inside its own hull
+   (:mod:`.split`, which also says how the typical size is found when most components are
+   piles). Components much smaller than the typical instance are fragments: rejected and
+   reported.
 
-Sizes are relative to the median component (the instances are identical objects), so the same
+Sizes are relative to the typical instance (the instances are identical objects), so the same
 settings work at any resolution. Everything here is numpy / OpenCV / scikit-image.
 """
 
@@ -38,6 +42,8 @@ from scipy import ndimage
 from moomins.datamodules.readers.options import to_schema
 from moomins.errors import ConfigError, SceneError
 from moomins.init.colour import to_lab
+from moomins.init.segmentation.split import (fill_small_holes, merge_parts, solidity, typical_area,
+                                             watershed_split)
 
 
 @dataclass
@@ -56,13 +62,22 @@ class ClassicalOptions:
     close_px: float = 2.0  # closing radius, px at 640 px width (scaled)
     refine_boundary: bool = False  # re-decide silhouette pixels by estimated coverage (step 4)
     split: bool = True  # watershed split of touching instances
-    split_area: float = 1.6  # split components larger than this many median areas ...
+    split_area: float = 1.6  # split components larger than this many typical areas ...
     split_solidity: float = 0.88  # ... or less convex than this (area / convex-hull area)
-    min_area: float = 0.2  # fragments: smaller than this fraction of the median area
-    # components larger than this many median areas after splitting are reported (kept: one
+    min_area: float = 0.2  # fragments: smaller than this fraction of the typical area
+    # components larger than this many typical areas after splitting are reported (kept: one
     # may be a group the watershed could not separate)
     max_area: float = 3.0
     min_pixels: int = 20  # absolute lower bound on an instance's area
+    # holes up to this area (px at 640 px width, scaled by area) are specks of the object's own
+    # colour and filled; larger ones are support seen through a part (a nut) or between parts
+    # and kept, so that the distance transform can separate touching instances. 30 px: a die's
+    # pips and specular spots fill, a nut's hole (about 200 px at 600 mm) does not
+    max_hole: float = 30.0
+    # split parts are merged back while their union is at most this many typical areas and as
+    # convex as one instance (a ring or an elongated part splits into several maxima); 1.3:
+    # above one instance's spread in area, below the two instances a true split separates
+    merge_area: float = 1.3
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any] | None) -> "ClassicalOptions":
@@ -70,6 +85,9 @@ class ClassicalOptions:
         options = to_schema(cfg, cls, "segmenter")
         if options.threshold <= 0 or options.min_area < 0 or options.split_area <= 1:
             raise ConfigError("segmenter.threshold must be > 0, min_area >= 0 and split_area > 1")
+        if options.max_hole < 0 or options.merge_area < 0:
+            raise ConfigError("segmenter.max_hole and segmenter.merge_area must be >= 0 "
+                              "(max_hole=inf fills every hole, merge_area=0 merges nothing)")
         return options
 
 
@@ -160,13 +178,13 @@ def _disk(radius: float) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
 
 
-def _clean(foreground: np.ndarray, open_r: float, close_r: float) -> np.ndarray:
+def _clean(foreground: np.ndarray, open_r: float, close_r: float, max_hole: float) -> np.ndarray:
     mask = foreground.astype(np.uint8)
     if open_r >= 0.5:
         mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _disk(open_r))
     if close_r >= 0.5:
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _disk(close_r))
-    return ndimage.binary_fill_holes(mask > 0)
+    return fill_small_holes(mask > 0, max_hole)
 
 
 def _refine_boundary(mask: np.ndarray, lab: np.ndarray, background: np.ndarray) -> np.ndarray:
@@ -200,31 +218,6 @@ def _components(mask: np.ndarray) -> tuple[int, np.ndarray, np.ndarray, np.ndarr
     return count, labels, stats[:, cv2.CC_STAT_AREA], centroids
 
 
-def _solidity(component: np.ndarray) -> float:
-    points = cv2.findNonZero(component.astype(np.uint8))
-    hull = cv2.convexHull(points)
-    hull_area = cv2.contourArea(hull) + 0.5 * cv2.arcLength(hull, True) + 1.0  # pixel areas
-    return float(component.sum() / hull_area)
-
-
-def _split(component: np.ndarray, radius: float) -> list[np.ndarray]:
-    """Watershed of one component on its distance transform; [component] if it does not split."""
-    from skimage.feature import peak_local_max
-    from skimage.segmentation import watershed
-
-    dist = ndimage.distance_transform_edt(component)
-    # Seeds: distance maxima of a sizeable fraction of an instance radius, about a radius apart.
-    peaks = peak_local_max(dist, min_distance=max(int(0.7 * radius), 2),
-                           threshold_abs=0.35 * radius, labels=component.astype(np.int32),
-                           exclude_border=False)
-    if len(peaks) < 2:
-        return [component]
-    markers = np.zeros(component.shape, np.int32)
-    markers[tuple(peaks.T)] = np.arange(1, len(peaks) + 1)
-    labels = watershed(-dist, markers, mask=component)
-    return [labels == k for k in range(1, len(peaks) + 1) if (labels == k).any()]
-
-
 def _box(mask: np.ndarray, pad: int) -> tuple[slice, slice]:
     ys, xs = np.nonzero(mask)
     H, W = mask.shape
@@ -247,13 +240,13 @@ def _largest(mask: np.ndarray) -> np.ndarray:
     return labels == 1 + int(np.argmax(areas[1:]))
 
 
-def _complete(core: np.ndarray, weak: np.ndarray, taken: np.ndarray) -> np.ndarray:
+def _complete(core: np.ndarray, weak: np.ndarray, taken: np.ndarray, max_hole: float = float("inf")) -> np.ndarray:
     """An instance from its core: the core plus the pixels inside the core's convex hull that
     differ from the support (grey or shadowed parts of the object), then holes filled.
 
     Shadows outside the hull stay out; a non-convex object keeps its concavities wherever the
     support shows through them (those pixels do not differ from the support)."""
-    return ndimage.binary_fill_holes(core | (weak & _hull(core) & ~taken))
+    return fill_small_holes(core | (weak & _hull(core) & ~taken), max_hole)
 
 
 # A piece of an instance mask: the box of the image it lies in and its mask inside that box.
@@ -276,7 +269,7 @@ def _foreground(image: np.ndarray, options: ClassicalOptions, scale: float,
     strong = weak
     if image.shape[2] == 3 and options.shadow_angle > 0:
         strong = weak & ~_shadow_like(image, background, options.shadow_angle, options.shadow_darkest)
-    cores = _clean(strong, options.open_px * scale, options.close_px * scale)
+    cores = _clean(strong, options.open_px * scale, options.close_px * scale, options.max_hole * scale ** 2)
     return lab, model, background, weak, cores
 
 
@@ -299,21 +292,27 @@ def _pieces_from_cores(labels: np.ndarray, count: int, areas: np.ndarray, centro
 
 
 def _split_touching(pieces: list[Piece], cores: np.ndarray, weak: np.ndarray, typical: float,
-                    options: ClassicalOptions, report: dict[str, Any]) -> list[Piece]:
+                    options: ClassicalOptions, scale: float, report: dict[str, Any]) -> list[Piece]:
     """Step 5's watershed: pieces much larger than ``typical`` or far from convex split."""
     radius = np.sqrt(typical / np.pi)
+    max_hole = options.max_hole * scale ** 2
     result = []
     for box, piece in pieces:
         area = piece.sum()
         if area > options.split_area * typical or (
-                area > 0.5 * typical and _solidity(piece) < options.split_solidity):
-            parts = _split(piece, radius)
+                area > 0.5 * typical and solidity(piece) < options.split_solidity):
+            core = fill_small_holes(piece & cores[box], max_hole)
+            parts = merge_parts(watershed_split(core, radius), typical, options.merge_area,
+                                options.split_solidity)
             report["split"] += len(parts) - 1
             if len(parts) > 1:
-                # Re-complete each part from its own core: the pair's hull spans the shadow
+                # Complete each part from its own core: the pair's hull spans the shadow
                 # between the two instances, each part's hull does not.
-                parts = [_complete(part & cores[box], weak[box] & part, np.zeros_like(part))
-                         if (part & cores[box]).sum() >= 3 else part for part in parts]
+                claimed = np.any(parts, axis=0)
+                parts = [_complete(part, weak[box] & piece & ~claimed, np.zeros_like(part), max_hole)
+                         for part in parts]
+            else:
+                parts = [piece]
             result.extend((box, part) for part in parts)
         else:
             result.append((box, piece))
@@ -367,9 +366,11 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
                               "background_sigma": [float(v) for v in model.sigma]}
     pieces = _pieces_from_cores(labels, count, areas, centroids, weak, int(np.ceil(2 * scale)) + 2,
                                 options, report)
-    typical = float(np.median([m.sum() for _, m in pieces])) if pieces else 1.0
+    max_hole = options.max_hole * scale ** 2
+    typical = typical_area([m for _, m in pieces], [fill_small_holes(m & cores[b], max_hole) for b, m in pieces],
+                           options.split_solidity, 2 * scale)
     if options.split and pieces:
-        pieces = _split_touching(pieces, cores, weak, typical, options, report)
+        pieces = _split_touching(pieces, cores, weak, typical, options, scale, report)
         typical = float(np.median([m.sum() for _, m in pieces]))
 
     kept = _instances(pieces, lab, background, typical, options, report)

@@ -42,8 +42,8 @@ from scipy import ndimage
 from moomins.datamodules.readers.options import to_schema
 from moomins.errors import ConfigError, SceneError
 from moomins.init.colour import to_lab
-from moomins.init.segmentation.split import (fill_small_holes, merge_parts, solidity, typical_area,
-                                             watershed_split)
+from moomins.init.segmentation.split import (edge_split, edge_strength, fill_small_holes, merge_parts,
+                                             solidity, typical_area, watershed_split)
 
 
 @dataclass
@@ -78,6 +78,14 @@ class ClassicalOptions:
     # convex as one instance (a ring or an elongated part splits into several maxima); 1.3:
     # above one instance's spread in area, below the two instances a true split separates
     merge_area: float = 1.3
+    # a part still larger than split_area instances after the watershed (touching parts with no
+    # narrowing between them) splits along its edges: pixels whose lightness gradient exceeds
+    # this many support-noise sigmas per pixel (0: no edge split). 1.5: the creases between
+    # metal parts; the support's own noise reaches 0.3-1.1 (95th percentile) on the dev scenes
+    edge: float = 1.5
+    # the edge strength's weight against the distance transform (in instance radii) in that
+    # watershed; 1: an edge at the threshold weighs as much as one radius of distance
+    edge_weight: float = 1.0
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any] | None) -> "ClassicalOptions":
@@ -85,9 +93,10 @@ class ClassicalOptions:
         options = to_schema(cfg, cls, "segmenter")
         if options.threshold <= 0 or options.min_area < 0 or options.split_area <= 1:
             raise ConfigError("segmenter.threshold must be > 0, min_area >= 0 and split_area > 1")
-        if options.max_hole < 0 or options.merge_area < 0:
-            raise ConfigError("segmenter.max_hole and segmenter.merge_area must be >= 0 "
-                              "(max_hole=inf fills every hole, merge_area=0 merges nothing)")
+        if min(options.max_hole, options.merge_area, options.edge, options.edge_weight) < 0:
+            raise ConfigError("segmenter.max_hole, merge_area, edge and edge_weight must be >= 0 "
+                              "(max_hole=inf fills every hole, merge_area=0 merges nothing, edge=0 "
+                              "does not split along edges)")
         return options
 
 
@@ -291,8 +300,24 @@ def _pieces_from_cores(labels: np.ndarray, count: int, areas: np.ndarray, centro
     return pieces
 
 
-def _split_touching(pieces: list[Piece], cores: np.ndarray, weak: np.ndarray, typical: float,
-                    options: ClassicalOptions, scale: float, report: dict[str, Any]) -> list[Piece]:
+def _split_along_edges(parts: list[np.ndarray], strength: np.ndarray, typical: float,
+                       options: ClassicalOptions) -> list[np.ndarray]:
+    """The parts still larger than ``split_area`` instances (parts that touch without a
+    narrowing, like a pile of metal parts) split again along their edges, then merged back."""
+    radius = np.sqrt(typical / np.pi)
+    out: list[np.ndarray] = []
+    for part in parts:
+        if part.sum() > options.split_area * typical:
+            out.extend(merge_parts(edge_split(part, strength, radius, options.edge, options.edge_weight),
+                                   typical, options.merge_area, options.split_solidity))
+        else:
+            out.append(part)
+    return out
+
+
+def _split_touching(pieces: list[Piece], cores: np.ndarray, weak: np.ndarray, strength: np.ndarray,
+                    typical: float, options: ClassicalOptions, scale: float,
+                    report: dict[str, Any]) -> list[Piece]:
     """Step 5's watershed: pieces much larger than ``typical`` or far from convex split."""
     radius = np.sqrt(typical / np.pi)
     max_hole = options.max_hole * scale ** 2
@@ -304,6 +329,8 @@ def _split_touching(pieces: list[Piece], cores: np.ndarray, weak: np.ndarray, ty
             core = fill_small_holes(piece & cores[box], max_hole)
             parts = merge_parts(watershed_split(core, radius), typical, options.merge_area,
                                 options.split_solidity)
+            if options.edge > 0:
+                parts = _split_along_edges(parts, strength[box], typical, options)
             report["split"] += len(parts) - 1
             if len(parts) > 1:
                 # Complete each part from its own core: the pair's hull spans the shadow
@@ -370,7 +397,8 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
     typical = typical_area([m for _, m in pieces], [fill_small_holes(m & cores[b], max_hole) for b, m in pieces],
                            options.split_solidity, 2 * scale)
     if options.split and pieces:
-        pieces = _split_touching(pieces, cores, weak, typical, options, scale, report)
+        strength = edge_strength(lab[..., 0], float(model.sigma[0]), scale)
+        pieces = _split_touching(pieces, cores, weak, strength, typical, options, scale, report)
         typical = float(np.median([m.sum() for _, m in pieces]))
 
     kept = _instances(pieces, lab, background, typical, options, report)

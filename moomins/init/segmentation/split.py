@@ -11,9 +11,14 @@ one instance's, so the typical instance size comes first:
    a nut, or between two parts, is what separates them.
 2. **Watershed.** A component to split is flooded on its negated distance transform from the
    distance maxima at least about one instance radius apart.
-3. **Merge.** The watershed over-splits a ring (a nut seen face-on has a maximum all around
-   its hole) and an elongated part; two touching parts are merged back while their union is
-   no larger than ``merge_area`` instances and, holes filled, as convex as one instance.
+3. **Merge.** The watershed over-splits an elongated part (and a ring: a nut seen face-on has
+   a maximum all around its hole); two touching parts are merged back while their union is no
+   larger than ``merge_area`` instances and, holes filled, as convex as one instance.
+4. **Edges.** Parts that touch without a narrowing between them (a pile of metal parts, whose
+   holes are dark, not the support) stay several instances large. Such a part is cut along its
+   edges (a high lightness gradient: the creases and shading steps between parts), seeded at
+   the distance maxima of what is left, flooded on the edge strength and the distance, and
+   merged back as in step 3.
 """
 
 from __future__ import annotations
@@ -121,3 +126,34 @@ def merge_parts(parts: list[np.ndarray], typical: float, max_area: float, min_so
         parts[a] = parts[a] | parts[b]
         del parts[b]
     return parts
+
+
+def edge_strength(lightness: np.ndarray, noise: float, blur_px: float) -> np.ndarray:
+    """(H, W) lightness gradient per pixel (Gaussian-smoothed by ``blur_px``) in units of the
+    support's noise ``noise`` (its robust sigma of L)."""
+    smooth = cv2.GaussianBlur(lightness.astype(np.float32), (0, 0), blur_px)
+    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0) / 8.0  # the Sobel kernel sums to 8 per pixel step
+    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1) / 8.0
+    return np.hypot(gx, gy) / max(noise, 1e-6)
+
+
+def edge_split(component: np.ndarray, strength: np.ndarray, radius: float, edge: float,
+               weight: float) -> list[np.ndarray]:
+    """A component the distance transform could not split: seeds at the distance maxima of the
+    component cut along its edges (``strength`` >= ``edge``), flooded over the component on
+    the edge strength plus the negated distance; [component] if it does not split."""
+    from skimage.feature import peak_local_max
+    from skimage.segmentation import watershed
+
+    cut = component & (strength < edge)
+    cut = cv2.morphologyEx(cut.astype(np.uint8), cv2.MORPH_OPEN, np.ones((3, 3), np.uint8)) > 0
+    dist = ndimage.distance_transform_edt(cut)
+    peaks = peak_local_max(dist, min_distance=max(int(0.7 * radius), 2), threshold_abs=0.35 * radius,
+                           labels=ndimage.label(cut)[0], exclude_border=False)
+    if len(peaks) < 2:
+        return [component]
+    markers = np.zeros(component.shape, np.int32)
+    markers[tuple(peaks.T)] = np.arange(1, len(peaks) + 1)
+    elevation = weight * np.minimum(strength / edge, 2.0) - dist / radius
+    labels = watershed(elevation, markers, mask=component)
+    return [labels == k for k in range(1, len(peaks) + 1) if (labels == k).any()]

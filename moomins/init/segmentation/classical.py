@@ -249,7 +249,7 @@ def _largest(mask: np.ndarray) -> np.ndarray:
     return labels == 1 + int(np.argmax(areas[1:]))
 
 
-def _complete(core: np.ndarray, weak: np.ndarray, taken: np.ndarray, max_hole: float = float("inf")) -> np.ndarray:
+def _complete(core: np.ndarray, weak: np.ndarray, taken: np.ndarray, max_hole: float) -> np.ndarray:
     """An instance from its core: the core plus the pixels inside the core's convex hull that
     differ from the support (grey or shadowed parts of the object), then holes filled.
 
@@ -283,10 +283,10 @@ def _foreground(image: np.ndarray, options: ClassicalOptions, scale: float,
 
 
 def _pieces_from_cores(labels: np.ndarray, count: int, areas: np.ndarray, centroids: np.ndarray,
-                       weak: np.ndarray, pad: int, options: ClassicalOptions,
+                       weak: np.ndarray, pad: int, max_hole: float, options: ClassicalOptions,
                        report: dict[str, Any]) -> list[Piece]:
-    """Every core component large enough, completed by the weak pixels inside its hull; the
-    too small ones reported as fragments."""
+    """Every core component large enough, completed by the weak pixels inside its hull (holes
+    up to ``max_hole`` px filled); the too small ones reported as fragments."""
     pieces: list[Piece] = []
     for k in range(1, count):
         if areas[k] < options.min_pixels:
@@ -296,7 +296,7 @@ def _pieces_from_cores(labels: np.ndarray, count: int, areas: np.ndarray, centro
         box = _box(labels == k, pad)
         core = labels[box] == k
         taken = (labels[box] > 0) & ~core
-        pieces.append((box, _complete(core, weak[box], taken)))
+        pieces.append((box, _complete(core, weak[box], taken, max_hole)))
     return pieces
 
 
@@ -391,9 +391,9 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
     report: dict[str, Any] = {"name": "classical", "components": int(count - 1), "split": 0,
                               "fragments": [], "oversized": [],
                               "background_sigma": [float(v) for v in model.sigma]}
-    pieces = _pieces_from_cores(labels, count, areas, centroids, weak, int(np.ceil(2 * scale)) + 2,
-                                options, report)
     max_hole = options.max_hole * scale ** 2
+    pieces = _pieces_from_cores(labels, count, areas, centroids, weak, int(np.ceil(2 * scale)) + 2,
+                                max_hole, options, report)
     typical = typical_area([m for _, m in pieces], [fill_small_holes(m & cores[b], max_hole) for b, m in pieces],
                            options.split_solidity, 2 * scale)
     if options.split and pieces:

@@ -77,7 +77,8 @@ def main() -> None:
                         help="set names (metal/dev) or scenes (metal/dev/0); default: metal/dev/0 die40/dev/0")
     parser.add_argument("--root", default=None, help="where set scenes are rendered or found")
     parser.add_argument("--scenes", nargs="*", default=[], help="BOP scene folders")
-    parser.add_argument("--segmenter", nargs="*", default=[], help="KEY=VALUE options of segmenter=classical")
+    parser.add_argument("--segmenter", nargs="*", default=[],
+                        help="KEY=VALUE options of segmenter=classical")
     parser.add_argument("--json", default=None)
     args = parser.parse_args()
     options = _options(args.segmenter)

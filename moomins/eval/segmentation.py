@@ -17,7 +17,8 @@ import numpy as np
 from moomins.eval.correspondence import match_by_iou
 
 
-def segmentation_scores(est_masks: np.ndarray, gt_masks: np.ndarray, match_iou: float = 0.5) -> dict[str, Any]:
+def segmentation_scores(est_masks: np.ndarray, gt_masks: np.ndarray,
+                        match_iou: float = 0.5) -> dict[str, Any]:
     """est (J, H, W), gt (G, H, W) bool → ``{"gt", "found", "matched", "mean_iou", "unmatched",
     "iou"}``: counts, the mean over the G GT instances of their matched IoU, the estimates whose
     IoU stays below ``match_iou``, and the (G,) IoU of each GT instance (0 where unmatched)."""

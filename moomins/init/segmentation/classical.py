@@ -325,7 +325,7 @@ def _split_touching(pieces: list[Piece], cores: np.ndarray, weak: np.ndarray, st
     for box, piece in pieces:
         area = piece.sum()
         if area > options.split_area * typical or (
-                area > 0.5 * typical and solidity(piece) < options.split_solidity):
+                area > 0.5 * typical and solidity(ndimage.binary_fill_holes(piece)) < options.split_solidity):
             core = fill_small_holes(piece & cores[box], max_hole)
             parts = merge_parts(watershed_split(core, radius), typical, options.merge_area,
                                 options.split_solidity)
@@ -394,8 +394,9 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
     max_hole = options.max_hole * scale ** 2
     pieces = _pieces_from_cores(labels, count, areas, centroids, weak, int(np.ceil(2 * scale)) + 2,
                                 max_hole, options, report)
-    typical = typical_area([m for _, m in pieces], [fill_small_holes(m & cores[b], max_hole) for b, m in pieces],
-                           options.split_solidity, 2 * scale)
+    # The cores with their large holes open: the support seen through and between parts.
+    open_cores = [fill_small_holes(m & cores[box], max_hole) for box, m in pieces]
+    typical = typical_area([m for _, m in pieces], open_cores, options.split_solidity, 2 * scale)
     if options.split and pieces:
         strength = edge_strength(lab[..., 0], float(model.sigma[0]), scale)
         pieces = _split_touching(pieces, cores, weak, strength, typical, options, scale, report)

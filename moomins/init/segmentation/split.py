@@ -57,7 +57,7 @@ def typical_area(pieces: list[np.ndarray], cores: list[np.ndarray], min_solidity
     areas = np.array([m.sum() for m in pieces], float)
     if not len(areas):
         return 1.0
-    solid = np.array([solidity(m) >= min_solidity for m in pieces])
+    solid = np.array([solidity(ndimage.binary_fill_holes(m)) >= min_solidity for m in pieces])
     if solid.sum() >= 3:
         return _weighted_median(areas[solid], areas[solid])
     heights: list[float] = []

@@ -30,7 +30,8 @@ def _hexagon(shape: tuple[int, int], centre: tuple[float, float], radius: float,
 
 
 def _pile(hexagons: list[tuple[float, float, float]], radius: float, hole: float = 0.0,
-          greys: list[float] | None = None, size: tuple[int, int] = (160, 220)) -> tuple[np.ndarray, np.ndarray]:
+          greys: list[float] | None = None, size: tuple[int, int] = (160, 220),
+          ) -> tuple[np.ndarray, np.ndarray]:
     """A photo of identical metal hexagons (centre x, y, angle) on the support, the later ones
     on top, each of one shade of ``greys`` (default: all alike), and their visible masks (J, H, W)."""
     rng = np.random.default_rng(0)
@@ -74,6 +75,16 @@ def test_separated_instances_segment_as_without_splitting() -> None:
     plain = segment_classical(image, ClassicalOptions(split=False))
     assert split.report["split"] == 0 and np.array_equal(split.masks, plain.masks)
     assert segmentation_scores(split.masks, truth)["iou"].min() >= 0.95
+
+
+def test_separated_nuts_keep_the_support_seen_through_their_holes() -> None:
+    centres = [(50.0, 50.0, 0.0), (150.0, 60.0, 15.0), (90.0, 120.0, 30.0)]
+    image, truth = _pile(centres, 26.0, hole=0.45)
+    result = segment_classical(image, ClassicalOptions())
+    assert segmentation_scores(result.masks, truth)["iou"].min() >= 0.95
+    assert not any(m[int(cy), int(cx)] for m in result.masks for cx, cy, _ in centres)
+    filled = segment_classical(image, ClassicalOptions(max_hole=float("inf")))  # every hole filled
+    assert segmentation_scores(filled.masks, truth)["iou"].max() < 0.85
 
 
 def test_the_typical_area_of_a_pile_comes_from_its_distance_maxima() -> None:

@@ -32,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from moomins.datamodules.readers import load_scene  # noqa: E402
 from moomins.datamodules.readers.synthetic import default_cache_dir  # noqa: E402
+from moomins.errors import ConfigError, run_command  # noqa: E402
 from moomins.eval.segmentation import segmentation_scores  # noqa: E402
 from moomins.init.segmentation.classical import ClassicalOptions, segment_classical  # noqa: E402
 from moomins.synth import sets  # noqa: E402
@@ -66,12 +67,12 @@ def _options(pairs: list[str]) -> ClassicalOptions:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep:
-            sys.exit(f"error: --segmenter takes KEY=VALUE, got {pair!r}")
+            raise ConfigError(f"--segmenter takes KEY=VALUE, got {pair!r}")
         cfg[key] = yaml.safe_load(value)
     return ClassicalOptions.from_config(cfg)
 
 
-def main() -> None:
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sets", nargs="*", default=None,
                         help="set names (metal/dev) or scenes (metal/dev/0); default: metal/dev/0 die40/dev/0")
@@ -99,7 +100,8 @@ def main() -> None:
               f"{r['unmatched']} | {r['split']} | {r['seconds']:.1f} |")
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

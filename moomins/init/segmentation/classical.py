@@ -395,8 +395,10 @@ def segment_classical(image: np.ndarray, options: ClassicalOptions | None = None
     pieces = _pieces_from_cores(labels, count, areas, centroids, weak, int(np.ceil(2 * scale)) + 2,
                                 max_hole, options, report)
     # The cores with their large holes open: the support seen through and between parts.
+    # Distance maxima under 4 px (at 640 px width) are rims and protrusions of a pile, not
+    # an instance's fattest place (2 px: metal dev piles over-split into ~2x the fragments).
     open_cores = [fill_small_holes(m & cores[box], max_hole) for box, m in pieces]
-    typical = typical_area([m for _, m in pieces], open_cores, options.split_solidity, 2 * scale)
+    typical = typical_area([m for _, m in pieces], open_cores, options.split_solidity, 4 * scale)
     if options.split and pieces:
         strength = edge_strength(lab[..., 0], float(model.sigma[0]), scale)
         pieces = _split_touching(pieces, cores, weak, strength, typical, options, scale, report)

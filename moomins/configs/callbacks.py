@@ -74,9 +74,12 @@ class DepthSearchConfig:
 @dataclass
 class RecoveryConfig:
     """``callbacks.pose_recovery``: a second chance for the instances robust removal flags, by a
-    search of their rotation over SO(3) (:mod:`moomins.strategy.recovery`)."""
+    search of their rotation over SO(3) (:mod:`moomins.strategy.recovery`); needs instance removal."""
 
-    enabled: bool = True
+    # Off by default: on the demo's fitted dice (~25 px) it brought back none of 6 instances turned by
+    # 120 degrees (benchmarks/recovery.py), and on the demo with 3 such instances (init.outliers=3)
+    # robust removal flagged none of them, so it never ran (issue 12's note)
+    enabled: bool = False
     views: int = 48  # object directions turned to the camera (a Fibonacci sphere) ...
     inplane: int = 12  # ... x in-plane angles: 576 coarse candidates, about 30 degrees apart
     coarse_surfels: int = 3000  # the most opaque surfels render the coarse grid (scales grown to match)

@@ -130,3 +130,14 @@ def test_search_turns_a_turned_instance_back_on_real_renders(tiny_die_scene_dir:
     error = float(rotation_angle_deg((R_after[0].T @ R_true[0])[None]))
     assert error < 4.0, error  # measured 2.05: the search renders diffuse only, the photo is shaded
     assert not system.recover_instance(1, 5)  # already right: kept
+
+
+def test_the_recovery_is_built_when_enabled_and_removal_is_on(tiny_die_scene_dir: Path) -> None:
+    base = ["data=bop", f"data.scene_dir={tiny_die_scene_dir}", "rasterizer=torch", "model.surfels.count=200",
+            "trainer.max_steps=10"]
+    for extra, built in ((["callbacks.pose_recovery.enabled=true"], True), ([], False),
+                         (["callbacks.pose_recovery.enabled=true", "callbacks.instance_removal.enabled=false"], False)):
+        cfg = compose_config(base + extra)
+        scene = load_scene(cfg.data)
+        system = build_system(cfg, scene, INITIALISERS.get("gt_noise")(scene, cfg.init, 0))
+        assert isinstance(system.recovery, PoseRecovery) == built, extra

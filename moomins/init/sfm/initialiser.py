@@ -1,4 +1,4 @@
-"""``init=sfm`` (the default): the paper's SfM step made robust, in six steps.
+"""``init=sfm`` (the default): the paper's SfM step made robust, in six steps (and a planar path).
 
 1. keypoints of upsampled instance crops mapped back to the full frame (:mod:`.features`);
 2. matches filtered by the colour layout around each keypoint before any geometry
@@ -12,6 +12,16 @@
    after each round (:mod:`.pnp`, :mod:`.merge`); the flip is checked again on the result;
 6. instances still unregistered get a best guess (:mod:`.unregistered`) and are flagged
    (:mod:`.finish`); the refinement's robust instance removal handles outliers.
+
+The planar path (:mod:`.planar`, ``init.planar``) runs between steps 4 and 5: for objects
+that rest on a large face every match is a plane, COLMAP's models of such groups are flat
+and wrong (the planar-pose ambiguity in every instance), and the homography path poses them
+instead. Its models compete with COLMAP's: flat COLMAP models (thinner than
+``planar.max_thickness``) are dropped when the planar path found a model; in a flat scene
+(at least ``planar.flat_scene`` of the pairs planar) the largest planar model is the
+reference, otherwise the largest model of all (a planar one on a tie). A planar reference is the
+result as it is (steps 5 and the final flip test are skipped: their bundle adjustments
+with free points undo the plane's evidence); the instances it leaves out get step 6's guesses.
 
 The report (``Initialisation.report``) has per stage the instances registered, the models
 found, the flip decisions, timings and, when the scene has ground-truth poses, the rotation
@@ -36,6 +46,7 @@ from moomins.init.sfm.features import InstanceFeatures, SiftOptions, extract_fea
 from moomins.init.sfm.finish import finish_initialisation
 from moomins.init.sfm.matching import MatchOptions, match_all
 from moomins.init.sfm.merge import merge_into
+from moomins.init.sfm.planar import PlanarOptions, planar_models
 from moomins.init.sfm.pnp import PnPOptions, filter_model, grow
 from moomins.init.sfm.reconstruction import SfMModel, bundle_adjust
 from moomins.init.sfm.report import record_time
@@ -60,6 +71,7 @@ class SfmOptions(SfmBaseOptions):
     flip: FlipOptions = field(default_factory=FlipOptions)
     pnp: PnPOptions = field(default_factory=PnPOptions)
     merge: bool = True  # merge the other COLMAP models through shared instances
+    planar: PlanarOptions = field(default_factory=PlanarOptions)
 
 
 def _features_and_matches(scene: MultiInstanceScene, sift: SiftOptions, match_options: MatchOptions,
@@ -138,6 +150,34 @@ def _resolve_flips(models: list[SfMModel], K: np.ndarray, W: int, H: int, featur
     return resolved
 
 
+def _with_planar(models: list[SfMModel], scene: MultiInstanceScene, features: list[InstanceFeatures],
+                 matches: Matches, options: PlanarOptions, report: dict[str, Any]) -> list[SfMModel]:
+    """The planar path's models among COLMAP's (module docstring): largest first."""
+    started = time.time()
+    planar, report["planar"] = planar_models(features, matches, scene.K, scene.visible_masks, options)
+    record_time(report, "planar", started)
+    flat = [m for m in models if thickness(m) < options.max_thickness] if planar else []
+    report["planar"]["colmap_flat_dropped"] = len(flat)
+    kept = [m for m in models if not any(m is f for f in flat)]
+    if planar and report["planar"]["planar_fraction"] >= options.flat_scene:
+        return planar + kept
+    # Stable sort: on a tie of size the planar model (listed first) wins.
+    return sorted(planar + kept, key=lambda m: -len(m.R))
+
+
+def _planar_reference(reference: SfMModel, report: dict[str, Any]) -> SfMModel:
+    """A planar group as the result, as it is: PnP growth, merging and the final flip test
+    all bundle-adjust with free points, which undoes the plane's evidence (on a generated
+    8-box scene, a group of 6 at 3-10 degrees ended at 112 degrees after PnP added 2)."""
+    for stage in ("pnp", "merged", "final"):
+        report["stages"][stage] = len(reference.R)
+    report["pnp"] = {"registered": 0, "instance_flips": 0}
+    report["merges"] = []
+    report["flips"]["final"] = "skipped: planar reference"
+    report["front_fraction"] = observed_front_fraction(reference)
+    return reference
+
+
 def _merge_others(reference: SfMModel, others: list[SfMModel], K: np.ndarray, W: int, H: int,
                   features: list[InstanceFeatures], filter_error: float) -> tuple[SfMModel, list[dict]]:
     """The other models merged into ``reference`` through the instances they share, each
@@ -204,10 +244,16 @@ def sfm_initialisation(scene: MultiInstanceScene, cfg: Mapping[str, Any] | None,
 
     features, matches = _features_and_matches(scene, options.features, options.matching, report)
     models, verified = _map(scene, features, matches, options, seed, report)
-    if not models:
-        log.warning("init=sfm: COLMAP found no model; every pose is a guess")
-        return finish_initialisation(scene, None, features, verified, options, report)
     resolved = _resolve_flips(models, K, W, H, features, margin, report)
+    if options.planar.enabled:
+        resolved = _with_planar(resolved, scene, features, matches, options.planar, report)
+    if not resolved:
+        log.warning("init=sfm: no model (COLMAP%s); every pose is a guess",
+                    ", planar path" if options.planar.enabled else "")
+        return finish_initialisation(scene, None, features, verified, options, report)
+    if resolved[0].source.startswith("planar"):
+        return finish_initialisation(scene, _planar_reference(resolved[0], report), features, verified,
+                                     options, report)
     reference = _register_and_merge(resolved, features, K, W, H, pnp_options, options.merge, seed, report)
     final = _final_flip(reference, features, K, W, H, margin, pnp_options.filter_error, report)
     return finish_initialisation(scene, final, features, verified, options, report)

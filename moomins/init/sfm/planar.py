@@ -58,6 +58,10 @@ class PlanarOptions:
     min_group: int = 3  # smaller groups make no model
     # a COLMAP model flatter than this (depth_flip.thickness) is replaced by the planar models
     max_thickness: float = 0.1
+    # when at least this fraction of the pairs with a homography are planar, the scene is flat
+    # (boxes: 0.99-1.0 on the dev scenes; 40 dice: 0.6) and the planar models come first
+    # whatever their size: COLMAP's models of such scenes are wrong (and not always flat)
+    flat_scene: float = 0.9
 
 
 @dataclass
@@ -70,9 +74,10 @@ class PlanarPair:
 
 
 def planar_pairs(features: list[InstanceFeatures], matches: dict[tuple[int, int], np.ndarray],
-                 K: np.ndarray, options: PlanarOptions) -> dict[tuple[int, int], PlanarPair]:
-    """Steps 1-2 for every matched pair; pairs that are not planar are left out."""
-    out = {}
+                 K: np.ndarray, options: PlanarOptions) -> tuple[dict[tuple[int, int], PlanarPair], int]:
+    """Steps 1-2 for every matched pair: the planar pairs, and how many pairs had a
+    homography of ``min_inliers`` (planar or not)."""
+    out, tested = {}, 0
     for (i, j), m in matches.items():
         if len(m) < options.min_inliers:
             continue
@@ -81,6 +86,7 @@ def planar_pairs(features: list[InstanceFeatures], matches: dict[tuple[int, int]
         H, h_mask = cv2.findHomography(a, b, cv2.RANSAC, options.ransac_px)
         if H is None or int(h_mask.sum()) < options.min_inliers:
             continue
+        tested += 1
         _, e_mask = cv2.findEssentialMat(a, b, K, method=cv2.RANSAC, prob=0.999,
                                          threshold=0.5 * options.ransac_px)
         if e_mask is not None and h_mask.sum() < options.planar_ratio * e_mask.sum():
@@ -95,7 +101,7 @@ def planar_pairs(features: list[InstanceFeatures], matches: dict[tuple[int, int]
         solutions = [(np.asarray(Rs[k], np.float64), np.asarray(ns[k], np.float64).ravel()) for k in index]
         if solutions:
             out[(i, j)] = PlanarPair(m[inl], solutions)
-    return out
+    return out, tested
 
 
 def _candidates(pairs: dict[tuple[int, int], PlanarPair]) -> dict[int, list[tuple[int, np.ndarray]]]:
@@ -217,7 +223,7 @@ def planar_models(features: list[InstanceFeatures], matches: dict[tuple[int, int
                   K: np.ndarray, masks: np.ndarray, options: PlanarOptions) -> tuple[list[SfMModel], dict]:
     """The planar path (module docstring): a model per group of at least ``min_group``
     instances (largest first), adjusted on its plane, and what each step found."""
-    pairs = planar_pairs(features, matches, K, options)
+    pairs, tested = planar_pairs(features, matches, K, options)
     normals = instance_normals(pairs, options)
     edges = relative_rotations(pairs, normals, options)
     inliers = {e: p.inliers for e, p in pairs.items()}
@@ -229,6 +235,6 @@ def planar_models(features: list[InstanceFeatures], matches: dict[tuple[int, int
                                       inliers, features, K)
         models.append(group_model(R, t, face, pairs, K, features, f"planar group {g}"))
         residual_px.append(round(error, 3))
-    info = {"pairs": len(pairs), "normals": len(normals), "edges": len(edges),
+    info = {"pairs": len(pairs), "planar_fraction": round(len(pairs) / max(tested, 1), 3), "normals": len(normals), "edges": len(edges),
             "groups": [len(m.R) for m in models], "residual_px": residual_px}
     return models, info

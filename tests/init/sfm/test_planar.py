@@ -44,7 +44,8 @@ def _plane_world(J: int, seed: int, distance: float = 10.0, floor_tilt: float = 
 def test_one_of_the_homography_solutions_is_the_relative_rotation_and_consistency_picks_it() -> None:
     R, t, features, matches = _plane_world(J=5, seed=0)
     options = PlanarOptions()
-    pairs = planar_pairs(features, matches, K, options)
+    pairs, tested = planar_pairs(features, matches, K, options)
+    assert tested == len(matches)
     assert set(pairs) == set(matches)  # every pair is planar
     ambiguous = 0
     for (i, j), pair in pairs.items():

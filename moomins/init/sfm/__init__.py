@@ -17,13 +17,17 @@ Their parts:
 
 - :mod:`.config`: the options both initialisers share, and the scene's preconditions (each
   ``init.*`` section is the options class of the module that reads it: ``features`` →
-  :class:`~.features.SiftOptions`, ``matching``, ``mapper``, ``flip``, ``pnp``, ``metric_scale``);
+  :class:`~.features.SiftOptions`, ``matching``, ``mapper``, ``flip``, ``pnp``, ``planar``,
+  ``metric_scale``);
 - :mod:`.features`: SIFT on upsampled instance crops, affine-simulated views, colour layouts;
 - :mod:`.matching`: pairwise matching gated by the colour layout before any geometry;
 - :mod:`.colmap`: the COLMAP database and incremental mapper, with the options it changes;
 - :mod:`.reconstruction`: the SfM state (:class:`~.reconstruction.SfMModel`), projection,
   bundle adjustment and the bridge to pycolmap;
 - :mod:`.depth_flip`: the depth-flip (mirror) ambiguity of weak perspective and its evidence;
+- :mod:`.planar`: the planar path, instances resting on a face posed from the homographies
+  between their matches; :mod:`.rotation_graph` chains them (spanning tree, rotation
+  averaging), :mod:`.plane_adjust` adjusts a group's poses with its points on the face plane;
 - :mod:`.pnp`: registering more instances by 2D-3D matching and absolute pose;
 - :mod:`.merge`: merging models through the instances they share;
 - :mod:`.unregistered`: best-guess poses for the instances no model registered;

@@ -17,9 +17,10 @@ The planar path (:mod:`.planar`, ``init.planar``) runs between steps 4 and 5: fo
 that rest on a large face every match is a plane, COLMAP's models of such groups are flat
 and wrong (the planar-pose ambiguity in every instance), and the homography path poses them
 instead. Its models compete with COLMAP's: flat COLMAP models (thinner than
-``planar.max_thickness``) are dropped when the planar path found a model; in a flat scene
-(at least ``planar.flat_scene`` of the pairs planar) the largest planar model is the
-reference, otherwise the largest model of all (a planar one on a tie). A planar reference is the
+``planar.max_thickness``) are dropped when the planar path found a model; the largest
+planar model is the reference when it has at least ``planar.min_share`` of the largest
+COLMAP model's instances (a face group of packs is the group COLMAP maps, wrongly), the
+largest model of all otherwise. A planar reference is the
 result as it is (steps 5 and the final flip test are skipped: their bundle adjustments
 with free points undo the plane's evidence); the instances it leaves out get step 6's guesses.
 
@@ -159,10 +160,10 @@ def _with_planar(models: list[SfMModel], scene: MultiInstanceScene, features: li
     flat = [m for m in models if thickness(m) < options.max_thickness] if planar else []
     report["planar"]["colmap_flat_dropped"] = len(flat)
     kept = [m for m in models if not any(m is f for f in flat)]
-    if planar and report["planar"]["planar_fraction"] >= options.flat_scene:
+    largest = max((len(m.R) for m in kept), default=0)
+    if planar and len(planar[0].R) >= options.min_share * largest:
         return planar + kept
-    # Stable sort: on a tie of size the planar model (listed first) wins.
-    return sorted(planar + kept, key=lambda m: -len(m.R))
+    return sorted(kept + planar, key=lambda m: -len(m.R))
 
 
 def _planar_reference(reference: SfMModel, report: dict[str, Any]) -> SfMModel:

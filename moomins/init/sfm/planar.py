@@ -52,16 +52,19 @@ class PlanarOptions:
     ransac_px: float = 2.0  # homography RANSAC threshold (full-frame px)
     min_inliers: int = 15  # a pair whose homography has fewer inliers is no edge
     planar_ratio: float = 0.8  # planar pair: H inliers >= this x E inliers (COLMAP's max_H_inlier_ratio)
-    normal_agree_deg: float = 8.0  # candidate normals of one instance this close agree
+    # candidate normals of one instance this close agree (box/dev/01: 12 normals, groups of 8 at
+    # 8 degrees; 11 at 12 degrees, the other dev scenes unchanged)
+    normal_agree_deg: float = 12.0
     min_agreeing: int = 2  # pairs that must agree on an instance's normal (itself included)
     max_residual_deg: float = 10.0  # relative rotations disagreeing more with the group are dropped
     min_group: int = 3  # smaller groups make no model
     # a COLMAP model flatter than this (depth_flip.thickness) is replaced by the planar models
     max_thickness: float = 0.1
-    # when at least this fraction of the pairs with a homography are planar, the scene is flat
-    # (boxes: 0.99-1.0 on the dev scenes; 40 dice: 0.6) and the planar models come first
-    # whatever their size: COLMAP's models of such scenes are wrong (and not always flat)
-    flat_scene: float = 0.9
+    # the largest planar model comes first when it has at least this fraction of the largest
+    # COLMAP model's instances: a pack's face group is the same group COLMAP maps, wrongly (and
+    # not always flat: thickness up to 0.46 on box/dev/00); a die's one-face groups are a few
+    # instances of COLMAP's 40
+    min_share: float = 0.8
 
 
 @dataclass

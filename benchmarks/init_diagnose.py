@@ -31,7 +31,6 @@ import argparse
 import json
 import sys
 from collections import Counter
-from itertools import combinations
 from pathlib import Path
 
 import cv2

@@ -25,9 +25,10 @@ Here the relative pose of two instances comes from the homography between their 
    spanning tree per connected group, rotations averaged over its cycles. Groups that show
    different faces join where an instance has reliable pairs with both (it shows two faces);
 5. translation from the mask's centroid and size (apparent size ~ 1 / depth, as
-   :mod:`.unregistered` does); the matched keypoints are triangulated into the group's
-   points, and the group becomes an :class:`~.reconstruction.SfMModel` (flag ``planar``),
-   bundle-adjusted under full perspective, that the initialiser treats like a COLMAP model.
+   :mod:`.unregistered` does); the group's poses adjusted with its points held on the face
+   plane (:mod:`.plane_adjust`), the tracks' points placed on that plane, and the group
+   becomes an :class:`~.reconstruction.SfMModel` (flag ``planar``) that the initialiser
+   weighs against COLMAP's models.
 """
 
 from __future__ import annotations
@@ -238,6 +239,7 @@ def planar_models(features: list[InstanceFeatures], matches: dict[tuple[int, int
                                       inliers, features, K)
         models.append(group_model(R, t, face, pairs, K, features, f"planar group {g}"))
         residual_px.append(round(error, 3))
-    info = {"pairs": len(pairs), "planar_fraction": round(len(pairs) / max(tested, 1), 3), "normals": len(normals), "edges": len(edges),
-            "groups": [len(m.R) for m in models], "residual_px": residual_px}
+    info = {"pairs": len(pairs), "planar_fraction": round(len(pairs) / max(tested, 1), 3),
+            "normals": len(normals), "edges": len(edges), "groups": [len(m.R) for m in models],
+            "residual_px": residual_px}
     return models, info

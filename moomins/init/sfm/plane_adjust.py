@@ -10,9 +10,10 @@ residual is its distance to the matched keypoint, both ways. Only the perspectiv
 plane then moves the poses. Unknowns: every instance's rotation (a rotation vector applied
 on the left of its start) and translation; the gauge (in-plane turn, in-plane shift, scale)
 is fixed by the root instance, whose translation is held and whose rotation may only tilt
-(no turn about its face normal). Robust Levenberg-Marquardt (scipy's MINPACK) on the RANSAC inliers: on the box dev scene 00 it
-reaches the minimum that a trust-region solver with a robust loss stops short of (median
-1.8 against 12 degrees) in a tenth of the time.
+(no turn about its face normal). Levenberg-Marquardt (scipy's MINPACK, squared loss) on
+the homographies' RANSAC inliers: on the box dev scene 00 it reaches the minimum that a
+trust-region solver with a soft-L1 loss stops short of (median 1.8 against 12 degrees) in
+a tenth of the time.
 """
 
 from __future__ import annotations

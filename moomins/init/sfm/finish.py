@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from moomins.errors import MoominsError
 from moomins.init.base import Initialisation
 from moomins.init.sfm.config import SfmBaseOptions
 from moomins.init.sfm.depth_flip import robust_centre
@@ -92,8 +93,13 @@ def _geometry(scene: MultiInstanceScene, points: np.ndarray, colours: np.ndarray
     _, areas = mask_geometry(scene.visible_masks)
     if len(points) >= min_points:
         return {"geometry": "points", "points": points, "colours": colours}
-    # Sphere of the object's apparent size at the median depth.
-    radius = float(np.median(np.sqrt(areas / np.pi) * t[:, 2] / scene.K[0, 0]))
+    # Sphere of the object's apparent size at the median depth, over the instances in front of the
+    # camera: a model that left some behind it (an unresolved flip) gave a negative radius here.
+    front = t[:, 2] > 0
+    if not front.any():
+        raise MoominsError(f"init=sfm placed every instance of {scene.source} behind the camera; try another "
+                           "seed or more init.mapper_runs")
+    radius = float(np.median(np.sqrt(areas[front] / np.pi) * t[front, 2] / scene.K[0, 0]))
     return {"geometry": "sphere", "radius": radius, "center": np.zeros(3)}
 
 

@@ -99,5 +99,6 @@ def test_xyz_experiments_run_end_to_end_on_a_scene_laid_out_as_xyzibd(tmp_path: 
         metrics = json.loads((tmp_path / name / "metrics.json").read_text())
         assert metrics["status"] == "finished" and metrics["steps"] == 3 and metrics["units"] == "mm"
         assert metrics["ground_truth"] is True and metrics["init"]["mre_deg"] is not None
-        assert metrics["initialisation"] == {"name": "gt_noise", "rot_deg": 5.0, "trans": 30.0, "radius": 70.0}
+        assert metrics["initialisation"] == {"name": "gt_noise", "rot_deg": 5.0, "trans": 30.0, "radius": 70.0,
+                                             "outliers": []}
     assert (tmp_path / "cache").is_dir()  # xyz_synth generated its scene into the cache

@@ -11,7 +11,8 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[2]
 TINY = ["trainer.max_steps=3", "trainer.enable_progress_bar=false", "trainer.log_every_n_steps=1",
         "model.surfels.count=100", "rasterizer=torch", "callbacks.image_logging.enabled=false",
-        "callbacks.instance_removal.enabled=false", "callbacks.adc.mode=off", "callbacks.mesh_eval.enabled=false"]
+        "callbacks.instance_removal.enabled=false", "callbacks.adc.mode=off", "callbacks.mesh_eval.enabled=false",
+        "callbacks.depth_search.enabled=false"]
 
 
 def run_cli(module: str, *args: str) -> subprocess.CompletedProcess:

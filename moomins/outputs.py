@@ -134,10 +134,11 @@ def instance_records(mask_ids: np.ndarray, gt_index: Optional[np.ndarray], remov
 
 
 def metrics_block(result: Optional[StageResult]) -> dict[str, Optional[float]]:
-    """metrics.json's "init" / "final": MRE, MTE and d_c (both directions), null where not computed."""
+    """metrics.json's "init" / "final": MRE, MTE (evo's, and with the object's symmetries) and d_c (both
+    directions), null where not computed."""
     values = result.scalars() if result is not None else {}
-    return {key: _finite_or_none(values.get(key)) for key in ("mre_deg", "mte", "chamfer", "chamfer_est_to_gt",
-                                                              "chamfer_gt_to_est")}
+    return {key: _finite_or_none(values.get(key)) for key in ("mre_deg", "mte", "mre_sym_deg", "mte_sym", "chamfer",
+                                                              "chamfer_est_to_gt", "chamfer_gt_to_est")}
 
 
 def write_metrics(path: Path, payload: dict[str, Any]) -> None:

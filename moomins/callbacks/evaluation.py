@@ -2,7 +2,12 @@
 
 Pose errors are evo's APE after a Sim(3) alignment of camera-in-object poses
 (``moomins.eval.poses``); estimated instances are matched to ground-truth ones by mask IoU
-(``moomins.eval.correspondence``), the paper's rule. Instances removed by robust instance
+(``moomins.eval.correspondence``), the paper's rule. Beside evo's numbers (what the paper
+reports), each stage has MRE / MTE with the object's symmetries from the scene's models_info
+(``mre_sym_deg``, ``mte_sym``: the GT of each instance may be any symmetric equivalent, BOP's
+practice; equal to evo's for an object without symmetries). An axially symmetric part's turn
+about its axis is invisible in any photo, so only the symmetric numbers can reach zero there.
+Instances removed by robust instance
 removal keep their per-instance errors (computed with the alignment of the active ones) but do
 not enter MRE/MTE. The mesh and its Chamfer distance are computed where a ``mesh_evaluator``
 is given (at the start and the end only: it is expensive). A scene without ground truth is a
@@ -44,6 +49,8 @@ class PoseMetrics:
     re_deg: Optional[np.ndarray] = None  # (J,) every matched instance's error (NaN: unmatched); None when restored
     te: Optional[np.ndarray] = None
     alignment: Optional[tuple] = None  # (s, R, t): estimated object frame -> GT object frame
+    mre_sym_deg: Optional[float] = None  # the same with the object's symmetries (module docstring)
+    mte_sym: Optional[float] = None
 
 
 @dataclass
@@ -57,13 +64,16 @@ class StageResult:
         """The numbers metrics.json reports per stage (None: not computed)."""
         p, m = self.poses, self.mesh
         return {"mre_deg": None if p is None else p.mre_deg, "mte": None if p is None else p.mte,
+                "mre_sym_deg": None if p is None else p.mre_sym_deg, "mte_sym": None if p is None else p.mte_sym,
                 "chamfer": None if m is None else m.chamfer,
                 "chamfer_est_to_gt": None if m is None else m.chamfer_est_to_gt,
                 "chamfer_gt_to_est": None if m is None else m.chamfer_gt_to_est}
 
     def to_dict(self) -> dict[str, Any]:
         """Plain numbers (checkpoints are loaded with torch.load(weights_only=True))."""
-        poses = None if self.poses is None else {"mre_deg": float(self.poses.mre_deg), "mte": float(self.poses.mte)}
+        poses = None if self.poses is None else {
+            key: None if getattr(self.poses, key) is None else float(getattr(self.poses, key))
+            for key in ("mre_deg", "mte", "mre_sym_deg", "mte_sym")}
         return {"poses": poses, "mesh": None if self.mesh is None else dict(vars(self.mesh))}
 
     @staticmethod
@@ -89,11 +99,12 @@ def match_to_reference(scene: MultiInstanceScene, reference: Optional[MultiInsta
 class PoseEvaluator:
     """MRE / MTE of the current poses against the ground truth (None without GT)."""
 
-    def __init__(self, scene: MultiInstanceScene, reference: Optional[MultiInstanceScene] = None,
-                 symmetries: Optional[list[np.ndarray]] = None) -> None:
+    def __init__(self, scene: MultiInstanceScene, reference: Optional[MultiInstanceScene] = None) -> None:
         self.reference = reference if reference is not None else scene
         self.gt_index = match_to_reference(scene, reference)
-        self.symmetries = symmetries
+        self.symmetries = [np.asarray(S, dtype=np.float64) for S in self.reference.symmetries] or None
+        self.continuous = [(np.asarray(c.axis, dtype=np.float64), np.asarray(c.offset, dtype=np.float64))
+                           for c in self.reference.continuous_symmetries] or None
 
     @property
     def available(self) -> bool:
@@ -109,7 +120,9 @@ class PoseEvaluator:
         gt_R = self.reference.gt_R[self.gt_index[use]]
         gt_t = self.reference.gt_t[self.gt_index[use]]
         try:
-            errors = pose_errors(R[use], t[use], gt_R, gt_t, align="sim3", symmetries=self.symmetries)
+            errors = pose_errors(R[use], t[use], gt_R, gt_t, align="sim3")
+            symmetric = errors if self.symmetries is None and self.continuous is None else pose_errors(
+                R[use], t[use], gt_R, gt_t, align="sim3", symmetries=self.symmetries, continuous=self.continuous)
         except DegenerateAlignmentError as error:
             log.warning("pose evaluation skipped: %s", error)
             return None
@@ -121,7 +134,7 @@ class PoseEvaluator:
         re = np.full(len(R), np.nan)
         te = np.full(len(R), np.nan)
         re[matched], te[matched] = per_all
-        return PoseMetrics(errors.mre_deg, errors.mte, re, te, errors.alignment)
+        return PoseMetrics(errors.mre_deg, errors.mte, re, te, errors.alignment, symmetric.mre_deg, symmetric.mte)
 
 
 class EvaluationCallback(L.Callback):
@@ -152,7 +165,7 @@ class EvaluationCallback(L.Callback):
 
     def _log(self, system: "MooMInsSystem", result: StageResult, prefix: str) -> None:
         values = result.scalars()
-        system.log_scalars({f"{prefix}/{key}": float(values[key]) for key in ("mre_deg", "mte", "chamfer")
+        system.log_scalars({f"{prefix}/{key}": float(values[key]) for key in ("mre_deg", "mte", "mre_sym_deg", "chamfer")
                             if values[key] is not None}, int(system.global_step))
         if result.poses is not None:
             self.latest_mre = float(result.poses.mre_deg)
@@ -191,7 +204,10 @@ class EvaluationCallback(L.Callback):
 
 def _report(stage: str, result: StageResult, has_gt: bool) -> None:
     if result.poses is not None:
-        log.info("%s: MRE %.3f deg, MTE %.3f", stage, result.poses.mre_deg, result.poses.mte)
+        p = result.poses
+        log.info("%s: MRE %.3f deg, MTE %.3f (with the object's symmetries: %.3f deg, %.3f)", stage, p.mre_deg,
+                 p.mte, float("nan") if p.mre_sym_deg is None else p.mre_sym_deg,
+                 float("nan") if p.mte_sym is None else p.mte_sym)
     elif not has_gt:
         log.info("%s: no ground truth: poses and mesh only", stage)
 

@@ -30,7 +30,11 @@ instance's own error.
 Symmetric objects: evo has no notion of object symmetry; with the default ``symmetries=None``
 the numbers are evo's, which is what the paper reports (Table 2; the paper attributes XYZ5's
 higher MRE to its rotational symmetry). With ``symmetries`` the ground truth of each instance
-may be replaced by any symmetric equivalent; see :func:`pose_errors`.
+may be replaced by any symmetric equivalent, discrete (BOP's ``symmetries_discrete``) or
+continuous (``symmetries_continuous``: a rotation by any angle about an axis, solved in closed
+form, :func:`optimal_twist`); see :func:`pose_errors`. That is the error a user of a symmetric
+part cares about (an axially symmetric bushing's turn about its axis cannot be seen), and the
+one BOP's symmetric metrics use.
 """
 
 from __future__ import annotations
@@ -120,6 +124,7 @@ def pose_errors(
     align: Alignment = "sim3",
     symmetries: Sequence[np.ndarray] | None = None,
     max_symmetry_iters: int = 20,
+    continuous: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> PoseErrors:
     """MRE (degrees) and MTE (GT units) of corresponding instances, as evo's APE computes them.
 
@@ -139,6 +144,14 @@ def pose_errors(
     because it always sees a symmetry while the camera centre does not move under a
     rotation about an axis through it. evo has no such option; the default (None) is what
     the paper reports.
+
+    continuous: optional continuous symmetries, each (axis (3,), offset (3,)): the model is
+    unchanged by any rotation about the axis through the point ``offset`` (BOP's
+    ``symmetries_continuous``, offset in GT units). Each candidate above (the identity and every
+    discrete S_k) is then composed with the turn about the axis that minimises the instance's
+    rotation error under the current alignment (:func:`optimal_twist`, exact, no sampling);
+    only the first continuous symmetry is used (an object has at most one axis of revolution
+    unless it is a sphere). ``symmetry_index`` still names the discrete candidate.
     """
     est_R, est_t, gt_R, gt_t = map(_as_f64, (est_R, est_t, gt_R, gt_t))
     J = est_R.shape[0]
@@ -150,32 +163,85 @@ def pose_errors(
     R_est, p_est = camera_in_object(est_R, est_t)
     R_gt, p_gt = camera_in_object(gt_R, gt_t)
 
-    if symmetries is None:
+    if symmetries is None and not continuous:
         sim3 = _align(p_est, p_gt, align)
         rot, trans = _errors(R_est, p_est, R_gt, p_gt, sim3)
         return PoseErrors(rot, trans, float(rot.mean()), float(trans.mean()), _as_tuple(sim3))
 
-    S = _check_symmetries(symmetries)
+    S = _check_symmetries(symmetries) if symmetries else np.zeros((0, 4, 4))
     S = np.concatenate([np.eye(4)[None], S])  # candidate 0: the identity
     # Symmetric GT T_c_o · S_k inverts to S_k⁻¹ · P_gt: rotation R_kᵀ R_gt, position R_kᵀ (p_gt − t_k).
     Rk_T = np.swapaxes(S[:, :3, :3], -1, -2)  # (K,3,3)
-    cand_R = np.einsum("kab,jbc->kjac", Rk_T, R_gt)  # (K,J,3,3)
-    cand_p = np.einsum("kab,kjb->kja", Rk_T, p_gt[None] - S[:, None, :3, 3])  # (K,J,3)
+    base_R = np.einsum("kab,jbc->kjac", Rk_T, R_gt)  # (K,J,3,3)
+    base_p = np.einsum("kab,kjb->kja", Rk_T, p_gt[None] - S[:, None, :3, 3])  # (K,J,3)
+    axis = None if not continuous else _check_axis(continuous[0])
     choice = np.zeros(J, dtype=np.int64)
     seen: list[np.ndarray] = []
     idx = np.arange(J)
+    sim3 = _align(p_est, base_p[0], align)
+    cand_R, cand_p = _twisted(base_R, base_p, R_est, sim3, axis)
     for _ in range(max_symmetry_iters):
-        sim3 = _align(p_est, cand_p[choice, idx], align)
         rot, trans = _errors(R_est[None], p_est[None], cand_R, cand_p, sim3)  # (K,J)
         # Lexicographic: rotation error (to 1e-9°, so that float noise cannot decide), then translation.
         new = np.array([np.lexsort((trans[:, j], np.round(rot[:, j], 9)))[0] for j in range(J)])
+        previous_positions = cand_p[choice, idx]
         seen.append(choice)
         choice = new
-        if any(np.array_equal(choice, c) for c in seen):
+        sim3 = _align(p_est, cand_p[choice, idx], align)
+        if axis is not None:  # the best twist moves with the alignment: iterate to its fixed point
+            cand_R, cand_p = _twisted(base_R, base_p, R_est, sim3, axis)
+            if np.array_equal(choice, seen[-1]) and np.abs(cand_p[choice, idx] - previous_positions).max() < 1e-9 * (
+                    1.0 + np.abs(previous_positions).max()):
+                break
+        elif any(np.array_equal(choice, c) for c in seen):
             break
-    sim3 = _align(p_est, cand_p[choice, idx], align)
     rot, trans = _errors(R_est, p_est, cand_R[choice, idx], cand_p[choice, idx], sim3)
     return PoseErrors(rot, trans, float(rot.mean()), float(trans.mean()), _as_tuple(sim3), choice - 1)
+
+
+def _check_axis(symmetry: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    axis, offset = (_as_f64(np.asarray(v)).reshape(3) for v in symmetry)
+    norm = float(np.linalg.norm(axis))
+    if not np.isfinite(norm) or norm < 1e-12 or not np.all(np.isfinite(offset)):
+        raise ValueError(f"a continuous symmetry needs a non-zero finite axis and a finite offset, got {symmetry}")
+    return axis / norm, offset
+
+
+def axis_rotation(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations by ``angle`` (...,) radians about the unit ``axis`` (3,) (Rodrigues)."""
+    angle = np.asarray(angle, dtype=np.float64)[..., None, None]
+    hat = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.cos(angle) * np.eye(3) + np.sin(angle) * hat + (1.0 - np.cos(angle)) * np.outer(axis, axis)
+
+
+def optimal_twist(R_aligned: np.ndarray, R_candidate: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """The angle θ (...,) of the turn A(θ) about ``axis`` (object frame) that minimises the angle of
+    E = R_alignedᵀ · A(θ)ᵀ R_candidate (camera-in-object rotations (...,3,3); the symmetric GT
+    T_c_o · A(θ) inverts to A(θ)ᵀ P_gt).
+
+    The angle of E is smallest where trace(E) = trace(A(θ)ᵀ N) is largest, N = R_candidate R_alignedᵀ;
+    with Rodrigues' A(θ) = cos θ I + sin θ [a]x + (1 − cos θ) a aᵀ that trace is
+    cos θ (tr N − aᵀNa) + sin θ tr([a]xᵀ N) + aᵀNa, largest at θ = atan2(tr([a]xᵀ N), tr N − aᵀNa).
+    """
+    N = R_candidate @ np.swapaxes(R_aligned, -1, -2)
+    hat = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    along = np.einsum("a,...ab,b->...", axis, N, axis)
+    sine = np.einsum("ba,...ba->...", hat, N)  # tr([a]xᵀ N) = Σ [a]x_ba N_ba
+    return np.arctan2(sine, np.trace(N, axis1=-2, axis2=-1) - along)
+
+
+def _twisted(base_R: np.ndarray, base_p: np.ndarray, R_est: np.ndarray, sim3: tuple,
+             axis: tuple[np.ndarray, np.ndarray] | None) -> tuple[np.ndarray, np.ndarray]:
+    """The candidates (K,J,3,3), (K,J,3), each turned about the continuous axis by its best angle
+    under ``sim3`` (unchanged without an axis). The turn about the axis through o is
+    x ↦ A (x − o) + o, so the candidate's position becomes Aᵀ (p − o) + o."""
+    if axis is None:
+        return base_R, base_p
+    direction, offset = axis
+    R_aligned = sim3[1] @ R_est  # (J,3,3), as _errors aligns them
+    theta = optimal_twist(R_aligned[None], base_R, direction)  # (K,J)
+    A_T = np.swapaxes(axis_rotation(direction, theta), -1, -2)
+    return A_T @ base_R, np.einsum("kjab,kjb->kja", A_T, base_p - offset) + offset
 
 
 def errors_under_alignment(

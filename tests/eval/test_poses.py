@@ -186,3 +186,67 @@ def test_symmetries_take_the_closest_symmetric_gt() -> None:
     assert np.all(a.symmetry_index == -1)
     with pytest.raises(ValueError):
         pose_errors(est_R, est_t, gt_R, gt_t, symmetries=[np.diag([1.0, 1.0, -1.0, 1.0])])
+
+
+def _turned_about(gt_R: np.ndarray, gt_t: np.ndarray, axis: np.ndarray, offset: np.ndarray,
+                  angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """T_c_o · A_j: each instance turned by angles[j] about the object-frame axis through offset."""
+    A = Rotation.from_rotvec(angles[:, None] * axis).as_matrix()
+    return gt_R @ A, np.einsum("jab,jb->ja", gt_R, offset - np.einsum("jab,b->ja", A, offset)) + gt_t
+
+
+def test_a_continuous_symmetry_forgives_any_turn_about_its_axis() -> None:
+    rng = np.random.default_rng(3)
+    gt_R, gt_t = _gt_scene(25, rng)
+    axis, offset = np.array([0.0, 0.6, 0.8]), np.array([4.0, -3.0, 2.0])
+    turned_R, turned_t = _turned_about(gt_R, gt_t, axis, offset, rng.uniform(-np.pi, np.pi, 25))
+    est_R, est_t = _regauged_estimate(turned_R, turned_t, rng, 0.0, 0.0)
+    assert pose_errors(est_R, est_t, gt_R, gt_t).mre_deg > 30
+    sym = pose_errors(est_R, est_t, gt_R, gt_t, continuous=[(axis, offset)])
+    assert sym.mre_deg < 1e-6 and sym.mte < 1e-6
+
+
+def test_the_continuous_symmetry_matches_a_dense_sampling_of_its_turns() -> None:
+    """The closed-form best turn against 0.05-degree samples of the turn as discrete symmetries
+    (an independent brute force through the discrete path), on noisy estimates with a flip."""
+    rng = np.random.default_rng(5)
+    gt_R, gt_t = _gt_scene(12, rng)
+    axis, offset = np.array([0.0, 0.0, 1.0]), np.array([0.0, 0.0, 5.0])
+    turned_R, turned_t = _turned_about(gt_R, gt_t, axis, offset, rng.uniform(-np.pi, np.pi, 12))
+    est_R, est_t = _regauged_estimate(turned_R, turned_t, rng, 3.0, 6.0)
+    samples = []
+    for degrees in np.arange(0.05, 360.0, 0.05):
+        S = np.eye(4)
+        S[:3, :3] = Rotation.from_rotvec(np.radians(degrees) * axis).as_matrix()
+        S[:3, 3] = offset - S[:3, :3] @ offset
+        samples.append(S)
+    brute = pose_errors(est_R, est_t, gt_R, gt_t, symmetries=samples)
+    exact = pose_errors(est_R, est_t, gt_R, gt_t, continuous=[(axis, offset)])
+    assert exact.mre_deg <= brute.mre_deg + 1e-9
+    assert brute.mre_deg - exact.mre_deg < 0.03  # half a sample's spacing at most, per instance
+    assert np.allclose(exact.rot_deg, brute.rot_deg, atol=0.03)
+    # a 0.05-degree turn moves a camera centre 600-900 mm away by up to 0.8 mm, and the alignment with it
+    assert np.allclose(exact.trans, brute.trans, atol=1.5)
+    # 3 degrees of noise with its turn about the axis forgiven: between 0 and 3 degrees per instance
+    assert np.all(exact.rot_deg <= 3.0 + 1e-9) and exact.mre_deg > 0.5
+
+
+def test_continuous_and_discrete_symmetries_compose() -> None:
+    """A cylinder-like part: any turn about z and the flip about x; estimates flipped and turned."""
+    rng = np.random.default_rng(8)
+    gt_R, gt_t = _gt_scene(20, rng)
+    axis, offset = np.array([0.0, 0.0, 1.0]), np.zeros(3)
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    flipped = rng.integers(0, 2, 20).astype(bool)
+    R, t = gt_R.copy(), gt_t.copy()
+    R[flipped] = gt_R[flipped] @ flip[:3, :3]
+    R, t = _turned_about(R, t, axis, offset, rng.uniform(-np.pi, np.pi, 20))
+    est_R, est_t = _regauged_estimate(R, t, rng, 0.0, 0.0)
+    only_turns = pose_errors(est_R, est_t, gt_R, gt_t, continuous=[(axis, offset)])
+    assert only_turns.mre_deg > 20
+    both = pose_errors(est_R, est_t, gt_R, gt_t, symmetries=[flip], continuous=[(axis, offset)])
+    assert both.mre_deg < 1e-6 and both.mte < 1e-6
+    # the gauge may take the flip itself: then exactly the other instances are flipped
+    assert np.array_equal(both.symmetry_index == 0, flipped) or np.array_equal(both.symmetry_index == 0, ~flipped)
+    with pytest.raises(ValueError):
+        pose_errors(est_R, est_t, gt_R, gt_t, continuous=[(np.zeros(3), offset)])

@@ -19,6 +19,9 @@ from moomins.report.collect import Run
 # (column, stage of metrics.json, key): Table 2's columns, in its order
 METRICS = (("init MRE", "init", "mre_deg"), ("init MTE", "init", "mte"), ("init d_c", "init", "chamfer"),
            ("MRE", "final", "mre_deg"), ("MTE", "final", "mte"), ("d_c", "final", "chamfer"))
+# Table 2's columns and, after them, the final MRE with the object's symmetries (evo's for an object
+# without; null in runs made before it existed)
+RESULTS = METRICS + (("MRE sym", "final", "mre_sym_deg"),)
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
-from moomins.report.groups import METRICS, Group, Stat, distinct_parts, labels, override_key, override_value
+from moomins.report.groups import METRICS, RESULTS, Group, Stat, distinct_parts, labels, override_key, override_value
 
 # The paper's names of the ablation rows (conf/ablation/), in its order
 ABLATIONS = {"no_mask_loss": "w/o L_m", "no_far": "w/o U_far", "no_near": "w/o U_near",
@@ -85,22 +85,23 @@ def _stat_record(prefix: str, stat: Stat) -> dict[str, Any]:
 
 def _notes(groups: list[Group]) -> list[str]:
     return [f"MRE in deg; MTE and d_c in {_units(groups)} (Sim(3)-aligned onto the ground truth); "
+            "MRE sym: the final MRE with the object's symmetries (metrics.json's mre_sym_deg); "
             "mean ± sample std (ddof 1) over the n seeds; time is wall time per run."]
 
 
 def results_table(groups: list[Group]) -> Table:
     """Table 2: one row per group."""
     table = Table("results", "Results (the layout of Table 2)",
-                  ["run", "n"] + [m[0] for m in METRICS] + ["steps", "time", "status"], notes=_notes(groups))
+                  ["run", "n"] + [m[0] for m in RESULTS] + ["steps", "time", "status"], notes=_notes(groups))
     for label, group in zip(labels(groups), groups):
-        stats = [group.stat(stage, key) for _, stage, key in METRICS]
+        stats = [group.stat(stage, key) for _, stage, key in RESULTS]
         steps, time = group.top_level("steps"), group.top_level("seconds")
         status = group.status if group.status == "finished" else f"{group.status}: {group.message}"
         table.cells.append([label, str(len(group.runs))] + [cell(s) for s in stats]
                            + [number(steps.mean, 0), seconds(time.mean), status])
         record: dict[str, Any] = {"run": label, "overrides": " ".join(group.overrides), "n": len(group.runs),
                                   "seeds": " ".join(group.seeds), "status": group.status, "message": group.message}
-        for (name, _, _), stat in zip(METRICS, stats):
+        for (name, _, _), stat in zip(RESULTS, stats):
             record.update(_stat_record(name, stat))
         record.update({"steps": steps.mean, "seconds mean": time.mean, "seconds std": time.std,
                        "folders": " ".join(str(run.path) for run in group.runs)})

@@ -85,14 +85,15 @@ def _stat_record(prefix: str, stat: Stat) -> dict[str, Any]:
 
 def _notes(groups: list[Group]) -> list[str]:
     return [f"MRE in deg; MTE and d_c in {_units(groups)} (Sim(3)-aligned onto the ground truth); "
-            "MRE sym: the final MRE with the object's symmetries (metrics.json's mre_sym_deg); "
             "mean ± sample std (ddof 1) over the n seeds; time is wall time per run."]
 
 
 def results_table(groups: list[Group]) -> Table:
     """Table 2: one row per group."""
     table = Table("results", "Results (the layout of Table 2)",
-                  ["run", "n"] + [m[0] for m in RESULTS] + ["steps", "time", "status"], notes=_notes(groups))
+                  ["run", "n"] + [m[0] for m in RESULTS] + ["steps", "time", "status"],
+                  notes=_notes(groups) + ["MRE sym: the final MRE with the object's symmetries (metrics.json's "
+                                          "mre_sym_deg; - for runs made before it existed)."])
     for label, group in zip(labels(groups), groups):
         stats = [group.stat(stage, key) for _, stage, key in RESULTS]
         steps, time = group.top_level("steps"), group.top_level("seconds")

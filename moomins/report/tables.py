@@ -187,8 +187,14 @@ def sweep_points(groups: list[Group]) -> list[SweepPoint]:
         init = group.runs[0].config.get("init") or {}
         rot, trans = float(init.get("rot_deg") or 0.0), float(init.get("trans") or 0.0)
         axis = "none" if rot == trans == 0 else "rotation" if trans == 0 else "translation" if rot == 0 else "both"
-        points.append(SweepPoint(" ".join(parts), axis, rot, trans, group))
-    return sorted(points, key=lambda p: (p.dataset, p.axis != "none", p.axis, p.rot_deg, p.trans))
+        # a sweep of one experiment has no distinguishing overrides: its tag names the dataset
+        points.append(SweepPoint(" ".join(parts) or (group.tag or ""), axis, rot, trans, group))
+    points = sorted(points, key=lambda p: (p.dataset, p.axis != "none", p.axis, p.rot_deg, p.trans))
+    # rot_0 and trans_0 are the same start (no noise): one row and one bar per noise, the first seen
+    unique: dict[tuple[str, float, float], SweepPoint] = {}
+    for point in points:
+        unique.setdefault((point.dataset, point.rot_deg, point.trans), point)
+    return list(unique.values())
 
 
 def sweep_table(groups: list[Group]) -> Optional[Table]:

@@ -83,3 +83,40 @@ def test_project_albedo_takes_the_photo_colour_under_each_visible_surfel() -> No
     # both instances see the front half: their colours average to (0.5, 0, 0.5)
     assert torch.allclose(a.albedo[front], torch.tensor([0.5, 0.0, 0.5]).expand(int(front.sum()), 3))
     assert torch.allclose(a.albedo[back], torch.full((int(back.sum()), 3), 0.2))
+
+
+def _hull_builder_case(J: int = 24):  # noqa: ANN202
+    from moomins.configs.model import SurfelConfig
+    from moomins.models.poses import InstancePoses
+    from moomins.models.reinitialisers import HullBuilder
+    from moomins.scene import MultiInstanceScene
+
+    R, t, masks = _views(J)
+    visible = np.zeros_like(masks.numpy())  # disjoint, inside each amodal mask: one pixel near the centre each
+    for j in range(J):
+        visible[j, 57 + j // 6, 77 + j % 6] = True
+    assert (visible <= masks.numpy()).all()
+    scene = MultiInstanceScene(image=np.zeros((H, W, 3), np.float32), K=K.double().numpy(),
+                               visible_masks=visible, amodal_masks=masks.numpy())
+    builder = HullBuilder(scene, SurfelConfig(count=300, hull_resolution=40, hull_min_fraction=0.9), seed=0)
+    return builder, InstancePoses(R, t)
+
+
+def test_the_hull_builder_sizes_its_box_by_the_masks_when_the_surfels_collapsed() -> None:
+    builder, poses = _hull_builder_case()
+    surfels = sphere_surfels(radius=10.0, count=200, channels=3)
+    surfels.params["means"].data.zero_()  # every surfel at one point: no spread to size the box by
+    assert builder.build(surfels, poses, None)
+    means = surfels.params["means"].detach().numpy()
+    radial = np.sqrt(((means / AXES) ** 2).sum(1))
+    assert surfels.n == 300 and np.all(np.isfinite(means)) and 0.9 < np.median(radial) < 1.2
+
+
+def test_a_hull_that_cannot_be_carved_leaves_the_surfels() -> None:
+    builder, poses = _hull_builder_case()
+    builder.masks = torch.zeros_like(builder.masks)
+    builder.masks[:, :5, :5] = True  # silhouettes in a corner that no pose explains: an empty hull
+    surfels = sphere_surfels(radius=10.0, count=200, channels=3)
+    before = surfels.params["means"].detach().clone()
+    assert not builder.build(surfels, poses, None)
+    assert surfels.n == 200 and torch.equal(surfels.params["means"].detach(), before)

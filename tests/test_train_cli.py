@@ -55,7 +55,7 @@ def test_a_scene_without_ground_truth_gives_poses_and_meshes(tmp_path: Path) -> 
     metrics = json.loads((run / "metrics.json").read_text())
     assert metrics["status"] == "finished" and metrics["ground_truth"] is False
     for stage in ("init", "final"):
-        assert metrics[stage] == {key: None for key in ("mre_deg", "mte", "mre_sym_deg", "mte_sym", "chamfer",
+        assert metrics[stage] == {key: None for key in ("mre_deg", "mte", "mre_sym_deg", "mte_sym", "mte_obj", "chamfer",
                                                         "chamfer_est_to_gt", "chamfer_gt_to_est")}
     assert all(r["gt_index"] is None and r["re_deg"] is None for r in metrics["instances"])
     assert "no ground truth: poses and mesh only" in result.stdout

@@ -7,6 +7,11 @@ reports), each stage has MRE / MTE with the object's symmetries from the scene's
 (``mre_sym_deg``, ``mte_sym``: the GT of each instance may be any symmetric equivalent, BOP's
 practice; equal to evo's for an object without symmetries). An axially symmetric part's turn
 about its axis is invisible in any photo, so only the symmetric numbers can reach zero there.
+And ``mte_obj``: the mean distance between each instance's object position in the camera frame and
+the truth's, under the same alignment (:func:`moomins.eval.poses.object_position_errors`). evo's MTE
+measures camera centres in the object frames, which move by |t| x the rotation error (about 21 mm
+per degree at 1.2 m); the paper's XYZ table (Init MTE exactly 30.00 mm under 5-degree rotation
+noise, 0.75 mm at 0.46 degrees) can only be this object-position error.
 Instances removed by robust instance
 removal keep their per-instance errors (computed with the alignment of the active ones) but do
 not enter MRE/MTE. The mesh and its Chamfer distance are computed where a ``mesh_evaluator``
@@ -30,7 +35,7 @@ import torch
 
 from moomins.callbacks.mesh_eval import MeshEvaluator, MeshMeasurement
 from moomins.eval.correspondence import match_by_iou
-from moomins.eval.poses import errors_under_alignment, pose_errors
+from moomins.eval.poses import errors_under_alignment, object_position_errors, pose_errors
 from moomins.geometry import DegenerateAlignmentError
 from moomins.scene import MultiInstanceScene
 
@@ -51,6 +56,7 @@ class PoseMetrics:
     alignment: Optional[tuple] = None  # (s, R, t): estimated object frame -> GT object frame
     mre_sym_deg: Optional[float] = None  # the same with the object's symmetries (module docstring)
     mte_sym: Optional[float] = None
+    mte_obj: Optional[float] = None  # the object positions' error in the camera frame (module docstring)
 
 
 @dataclass
@@ -65,6 +71,7 @@ class StageResult:
         p, m = self.poses, self.mesh
         return {"mre_deg": None if p is None else p.mre_deg, "mte": None if p is None else p.mte,
                 "mre_sym_deg": None if p is None else p.mre_sym_deg, "mte_sym": None if p is None else p.mte_sym,
+                "mte_obj": None if p is None else p.mte_obj,
                 "chamfer": None if m is None else m.chamfer,
                 "chamfer_est_to_gt": None if m is None else m.chamfer_est_to_gt,
                 "chamfer_gt_to_est": None if m is None else m.chamfer_gt_to_est}
@@ -73,7 +80,7 @@ class StageResult:
         """Plain numbers (checkpoints are loaded with torch.load(weights_only=True))."""
         poses = None if self.poses is None else {
             key: None if getattr(self.poses, key) is None else float(getattr(self.poses, key))
-            for key in ("mre_deg", "mte", "mre_sym_deg", "mte_sym")}
+            for key in ("mre_deg", "mte", "mre_sym_deg", "mte_sym", "mte_obj")}
         return {"poses": poses, "mesh": None if self.mesh is None else dict(vars(self.mesh))}
 
     @staticmethod
@@ -134,7 +141,9 @@ class PoseEvaluator:
         re = np.full(len(R), np.nan)
         te = np.full(len(R), np.nan)
         re[matched], te[matched] = per_all
-        return PoseMetrics(errors.mre_deg, errors.mte, re, te, errors.alignment, symmetric.mre_deg, symmetric.mte)
+        placed = float(object_position_errors(R[use], t[use], gt_t, errors.alignment).mean())
+        return PoseMetrics(errors.mre_deg, errors.mte, re, te, errors.alignment, symmetric.mre_deg, symmetric.mte,
+                           placed)
 
 
 class EvaluationCallback(L.Callback):
@@ -165,7 +174,7 @@ class EvaluationCallback(L.Callback):
 
     def _log(self, system: "MooMInsSystem", result: StageResult, prefix: str) -> None:
         values = result.scalars()
-        system.log_scalars({f"{prefix}/{key}": float(values[key]) for key in ("mre_deg", "mte", "mre_sym_deg", "chamfer")
+        system.log_scalars({f"{prefix}/{key}": float(values[key]) for key in ("mre_deg", "mte", "mre_sym_deg", "mte_obj", "chamfer")
                             if values[key] is not None}, int(system.global_step))
         if result.poses is not None:
             self.latest_mre = float(result.poses.mre_deg)
@@ -205,9 +214,9 @@ class EvaluationCallback(L.Callback):
 def _report(stage: str, result: StageResult, has_gt: bool) -> None:
     if result.poses is not None:
         p = result.poses
-        log.info("%s: MRE %.3f deg, MTE %.3f (with the object's symmetries: %.3f deg, %.3f)", stage, p.mre_deg,
-                 p.mte, float("nan") if p.mre_sym_deg is None else p.mre_sym_deg,
-                 float("nan") if p.mte_sym is None else p.mte_sym)
+        log.info("%s: MRE %.3f deg, MTE %.3f (with the object's symmetries: %.3f deg, %.3f; object positions: %.3f)",
+                 stage, p.mre_deg, p.mte, float("nan") if p.mre_sym_deg is None else p.mre_sym_deg,
+                 float("nan") if p.mte_sym is None else p.mte_sym, float("nan") if p.mte_obj is None else p.mte_obj)
     elif not has_gt:
         log.info("%s: no ground truth: poses and mesh only", stage)
 

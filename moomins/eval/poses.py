@@ -262,6 +262,28 @@ def errors_under_alignment(
     return _errors(R_est, p_est, R_gt, p_gt, _as_tuple(alignment))
 
 
+def object_position_errors(
+    est_R: np.ndarray | torch.Tensor,
+    est_t: np.ndarray | torch.Tensor,
+    gt_t: np.ndarray | torch.Tensor,
+    alignment: tuple,
+) -> np.ndarray:
+    """(J,) distances between each instance's object position in the camera frame and the truth's,
+    in GT units, under a GIVEN alignment (s, Q, c) with x_gt = s Q y + c (:func:`pose_errors`).
+
+    The point of the estimate's object frame that the alignment puts at the GT object's origin is
+    y0 = Qᵀ(−c)/s; in camera j it lies at s (R_j y0 + t_j) = s t_j − R_j Qᵀ c (GT units): the GT
+    origin as the estimate places it, compared with t_gt,j. So the error is the object's translation
+    error as BOP and a robot see it (the camera frame, mm), free of the object frame's gauge, and not
+    the camera-centre error that evo's APE on camera-in-object poses gives (``trans``): that one
+    grows with the distance to the camera, |t| x the rotation error, where this one does not.
+    """
+    est_R, est_t, gt_t = map(_as_f64, (est_R, est_t, gt_t))
+    s, Q, c = _as_tuple(alignment)
+    placed = s * est_t - np.einsum("jab,b->ja", est_R, Q.T @ c)
+    return np.linalg.norm(placed - gt_t, axis=-1)
+
+
 def _as_tuple(sim3: tuple) -> tuple[float, np.ndarray, np.ndarray]:
     s, R, t = sim3
     return float(s), np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)

@@ -20,8 +20,8 @@ from moomins.report.collect import Run
 METRICS = (("init MRE", "init", "mre_deg"), ("init MTE", "init", "mte"), ("init d_c", "init", "chamfer"),
            ("MRE", "final", "mre_deg"), ("MTE", "final", "mte"), ("d_c", "final", "chamfer"))
 # Table 2's columns and, after them, the final MRE with the object's symmetries (evo's for an object
-# without; null in runs made before it existed)
-RESULTS = METRICS + (("MRE sym", "final", "mre_sym_deg"),)
+# without) and the object positions' error in the camera frame (null in runs made before they existed)
+RESULTS = METRICS + (("MRE sym", "final", "mre_sym_deg"), ("MTE obj", "final", "mte_obj"))
 
 
 @dataclass(frozen=True)

@@ -93,7 +93,8 @@ def results_table(groups: list[Group]) -> Table:
     table = Table("results", "Results (the layout of Table 2)",
                   ["run", "n"] + [m[0] for m in RESULTS] + ["steps", "time", "status"],
                   notes=_notes(groups) + ["MRE sym: the final MRE with the object's symmetries (metrics.json's "
-                                          "mre_sym_deg; - for runs made before it existed)."])
+                                          "mre_sym_deg); MTE obj: the final error of the object positions in the "
+                                          "camera frame (mte_obj); - for runs made before they existed."])
     for label, group in zip(labels(groups), groups):
         stats = [group.stat(stage, key) for _, stage, key in RESULTS]
         steps, time = group.top_level("steps"), group.top_level("seconds")

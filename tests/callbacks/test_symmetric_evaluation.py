@@ -44,3 +44,13 @@ def test_without_symmetries_both_are_evos() -> None:
                                                   keepdims=True)).as_matrix()
     metrics = PoseEvaluator(scene)(scene.gt_R @ noise, scene.gt_t + 5.0, np.ones(scene.J, bool))
     assert metrics.mre_deg > 1 and metrics.mre_sym_deg == metrics.mre_deg and metrics.mte_sym == metrics.mte
+
+
+def test_the_object_positions_error_is_the_translation_noise() -> None:
+    scene = _scene([])
+    shift = np.random.default_rng(2).normal(size=(scene.J, 3))
+    shift *= 30.0 / np.linalg.norm(shift, axis=1, keepdims=True)
+    metrics = PoseEvaluator(scene)(scene.gt_R.copy(), scene.gt_t + shift, np.ones(scene.J, bool))
+    # the Sim(3) fitted on 8 noisy camera centres takes a little of the 30 mm; never adds to it much
+    assert 20.0 < metrics.mte_obj <= 31.0
+    assert StageResult.from_dict(StageResult(metrics).to_dict()).poses.mte_obj == metrics.mte_obj

@@ -250,3 +250,26 @@ def test_continuous_and_discrete_symmetries_compose() -> None:
     assert np.array_equal(both.symmetry_index == 0, flipped) or np.array_equal(both.symmetry_index == 0, ~flipped)
     with pytest.raises(ValueError):
         pose_errors(est_R, est_t, gt_R, gt_t, continuous=[(np.zeros(3), offset)])
+
+
+def test_object_positions_give_the_translation_noise_and_ignore_the_gauge() -> None:
+    from moomins.eval.poses import object_position_errors
+
+    rng = np.random.default_rng(21)
+    gt_R, gt_t = _gt_scene(30, rng)
+    shift = rng.normal(size=(30, 3))
+    shift *= 30.0 / np.linalg.norm(shift, axis=1, keepdims=True)  # exactly 30 mm each, as the XYZ protocol
+    noisy_t = gt_t + shift
+    assert np.allclose(object_position_errors(gt_R, noisy_t, gt_t, (1.0, np.eye(3), np.zeros(3))), 30.0)
+    # the same estimate seen through a Sim(3) gauge of its object frame: x_gt = sigma Q y + c
+    sigma, Q, c = 0.02, Rotation.random(random_state=rng).as_matrix(), np.array([12.0, -40.0, 7.0])
+    # y = Q^T (x - c) / sigma, so T_c_o,est = (R Q sigma, (t + R c) / sigma) in the estimate's units
+    R_g, t_g = gt_R @ Q * 1.0, (noisy_t + np.einsum("jab,b->ja", gt_R, c)) / sigma
+    assert np.allclose(object_position_errors(R_g, t_g, gt_t, (sigma, Q, c)), 30.0)
+    # with the fitted alignment of pose_errors: 5-degree rotations no longer count (evo's MTE grows with them)
+    turned_R = gt_R @ Rotation.from_rotvec(np.radians(5.0) * Rotation.random(30, random_state=rng).as_rotvec()
+                                          / np.linalg.norm(Rotation.random(30, random_state=rng).as_rotvec(), axis=1,
+                                                           keepdims=True)).as_matrix()
+    errors = pose_errors(turned_R, gt_t, gt_R, gt_t)
+    assert errors.mte > 30.0  # 5 degrees at 600-900 mm move the camera centres by ~50-80 mm
+    assert object_position_errors(turned_R, gt_t, gt_t, errors.alignment).mean() < 0.2 * errors.mte

@@ -155,6 +155,14 @@ def test_ablations_change_what_they_name() -> None:
 
 
 
+def test_model_hull_is_the_joint_schedule_on_a_carved_hull() -> None:
+    hull = compose_config(["model=hull"]).model
+    joint = compose_config(["model=moomins"]).model
+    assert hull.surfels.geometry == "hull" and hull.coarse_to_fine.translation_only is True
+    assert hull.shape_start_fraction == joint.shape_start_fraction == 0.0
+    assert hull.surfels.albedo_init == joint.surfels.albedo_init and hull.lr == joint.lr
+
+
 def test_model_paper_is_exactly_the_papers_schedule() -> None:
     """model=paper pins the paper's values (it is not an alias of the default model)."""
     paper = compose_config(["model=paper"]).model

@@ -19,7 +19,7 @@ import torch
 from lightning.pytorch.loggers import TensorBoardLogger
 from omegaconf import DictConfig
 
-from moomins import bop_export
+from moomins import bop_export, time_budget
 from moomins.build import build_callbacks, build_datamodule, build_system
 from moomins.callbacks import EvaluationCallback
 from moomins.callbacks.checkpoint import RunInterrupted
@@ -110,6 +110,9 @@ def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path,
         init = INITIALISERS.get(str(cfg.init.name))(scene, cfg.init, int(cfg.seed))
         timings["initialisation"] = time.time() - stage
         log.info("init=%s: %.1f s", cfg.init.name, timings["initialisation"])
+        plan = time_budget.plan_run(cfg, scene, init, out_dir)
+        if plan is not None:
+            timings["time_budget_probe"] = plan.probe_s
         system = build_system(cfg, scene, init)
         log.info("rasterizer: %s", system.rasterizer_name)
         datamodule = build_datamodule(cfg, scene, system)
@@ -126,7 +129,7 @@ def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path,
         timings.update(mesh_seconds)
         timings["optimisation"] -= sum(mesh_seconds.values())
         summary = finish_run(system, scene, init, evaluation, out_dir, seconds=time.time() - started,
-                             timings=timings)
+                             timings=timings, plan=plan)
     except BaseException as error:
         end_run(out_dir, error, 0 if system is None else int(system.global_step))
         raise
@@ -136,7 +139,8 @@ def train_scene(cfg: DictConfig, scene: MultiInstanceScene, out_dir: Path,
 
 def finish_run(system: MooMInsSystem, scene: MultiInstanceScene, init: Initialisation,
                evaluation: Optional[EvaluationCallback], out_dir: Path, seconds: float,
-               timings: Optional[dict[str, float]] = None) -> dict[str, Any]:
+               timings: Optional[dict[str, float]] = None,
+               plan: Optional[time_budget.TimeBudgetPlan] = None) -> dict[str, Any]:
     """Write poses.json, canonical.ply, renders/ and, last, metrics.json."""
     with torch.no_grad():
         R, t = system.poses.matrices()
@@ -164,6 +168,9 @@ def finish_run(system: MooMInsSystem, scene: MultiInstanceScene, init: Initialis
         "steps": int(system.global_step),
         "seconds": float(seconds),
         "timings": {k: round(float(v), 2) for k, v in (timings or {}).items()},
+        # the plan of trainer.time_budget_s beside what the optimisation took (None: no budget)
+        "time_budget": None if plan is None else {**plan.to_dict(),
+                                                  "optimisation_s": round(float((timings or {}).get("optimisation", 0.0)), 2)},
         "rasterizer": system.rasterizer_name,
         "surfels": int(system.surfels.n),
         "instances_active": int(active.sum()),

@@ -41,7 +41,8 @@ LOG_FILE = "train.log"  # Hydra's log of the job (the job is named after moomins
 STATUSES = ("running", "finished", "failed", "interrupted")
 # What marks a folder as holding a run, and what overwrite=true removes besides.
 RUN_MARKERS = ("metrics.json", STATUS_FILE, "checkpoints")
-RUN_OUTPUTS = RUN_MARKERS + ("poses.json", "canonical.ply", "renders", "tensorboard", "results_bop.csv")
+RUN_OUTPUTS = RUN_MARKERS + ("poses.json", "canonical.ply", "renders", "tensorboard", "results_bop.csv",
+                             "time_budget.json")
 
 
 def atomic_write(path: Path, write: Callable[[Path], Any]) -> None:

@@ -50,6 +50,7 @@ RANGES: tuple[tuple[str, float, Optional[float], bool], ...] = (
     ("init.*.ratio", 0, 1, False),
     ("init.radius_scale", 0, None, True),
     ("init.radius", 0, None, True),
+    ("trainer.time_budget_s", 0, None, True),
     ("*.schedule_scale", 0, None, True),
     ("callbacks.mesh_eval.icp_scale_range", 0, None, True),
     ("callbacks.mesh_eval.mesh.*", 0, None, True),

@@ -23,6 +23,9 @@ class TrainerConfig:
     """``trainer``: Lightning Trainer arguments (manual optimisation: one optimiser step per training step)."""
 
     max_steps: int = 3000
+    # Seconds of optimisation: when set, max_steps is planned from it once, at the start, from a
+    # step time measured here, saved with the run and repeated on resume (moomins/time_budget.py).
+    time_budget_s: Optional[float] = None
     accelerator: str = "auto"
     devices: Union[int, str] = 1
     log_every_n_steps: int = 10

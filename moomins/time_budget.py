@@ -1,0 +1,235 @@
+"""A run sized by a time budget: ``trainer.time_budget_s=SECONDS`` sets ``trainer.max_steps`` once,
+at the start, from a step time measured on this machine.
+
+Every schedule of a run (rates, phases, density control, removal checks) is laid out over
+``trainer.max_steps``, so a budget cannot end a run early without changing what the run is. The
+step count is therefore planned before the first step and never changed afterwards:
+
+1. a probe (:func:`measure_step_seconds`) times a few real ``Trainer.fit`` steps of a throw-away
+   copy of the run's system, in the costliest phase a run repeats (every loss term on, shape
+   free, specular shading; the same probe as ``benchmarks/train_step.py``), at the initial
+   surfel count and, when density control can grow the object, at its cap
+   (``callbacks.adc.max_surfels``);
+2. :func:`planned_step_seconds` weighs the two: the steps before the shape is released
+   (``model.shape_start_fraction``) at the initial count, the rest at the cap (an upper bound:
+   the object grows towards the cap over the density window);
+3. ``max_steps = floor(budget / planned step seconds)``, written to ``RUN/time_budget.json``
+   and into the folder's saved config (``.hydra/config.yaml``), so ``resume=RUN`` repeats exactly
+   that schedule and a run stays deterministic for its seed: the probe leaves the random state as
+   it found it (:func:`preserved_random_state`), and a planned run equals the same run with
+   ``trainer.max_steps`` set to the planned count (tested).
+
+The budget covers the optimisation steps only. Loading, initialisation, the probe itself and the
+initial and final mesh evaluations come on top (each is timed in ``metrics.json``'s ``timings``);
+the occasional events the probe does not repeat (removal checks, depth search, pose recovery)
+make the real run a little longer than planned: ``metrics.json``'s ``time_budget`` gives the
+plan beside the seconds the optimisation took.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import random
+import statistics
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterator, Optional
+
+import lightning as L
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf, open_dict
+
+from moomins.errors import ConfigError
+from moomins.init.base import Initialisation
+from moomins.run_folder import record_steps, write_json
+from moomins.scene import MultiInstanceScene
+
+log = logging.getLogger("moomins")
+
+PLAN_FILE = "time_budget.json"
+PROBE_WARMUP_STEPS = 2  # the first steps build caches and the rasterizer's buffers
+PROBE_STEPS = 4  # timed steps per surfel count (their median)
+# The costliest step a run repeats: everything a late step does, from step 0 of the probe.
+PROBE_OVERRIDES = {
+    "model.coarse_to_fine.until_fraction": 0.0, "model.shape_start_fraction": 0.0,
+    "model.pose_start_fraction": 0.0, "model.diffuse_warmup_steps": 0,
+    "model.loss.start.normal": 0, "model.loss.start.distortion": 0,
+    # no opacity pruning: split surfels of a low-opacity sphere fall below the threshold at once,
+    # and the probe would not time the count asked for
+    "callbacks.adc.prune_opacity": 0.0,
+    "callbacks.instance_removal.enabled": False, "callbacks.depth_search.enabled": False,
+    "callbacks.pose_recovery.enabled": False,
+}
+
+
+@dataclass
+class TimeBudgetPlan:
+    """What ``trainer.time_budget_s`` decided at the start of a run (``RUN/time_budget.json``)."""
+
+    budget_s: float
+    step_seconds: dict[str, float]  # surfel count -> median seconds of a probe step
+    shape_start_fraction: float
+    planned_step_s: float
+    max_steps: int
+    probe_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, payload: dict[str, Any]) -> "TimeBudgetPlan":
+        return cls(**{key: payload[key] for key in cls.__dataclass_fields__})
+
+
+def _grow_by_splitting(system: Any, count: int, seed: int) -> None:
+    """Split random surfels (density control's split) until the canonical set has ``count``."""
+    from moomins.models import optim_ops
+
+    generator = torch.Generator().manual_seed(seed + 97)
+    while system.surfels.n < count:
+        n = system.surfels.n
+        chosen = torch.randperm(n, generator=generator)[:min(n, count - n)]
+        mask = torch.zeros(n, dtype=torch.bool)
+        mask[chosen] = True
+        optim_ops.split(system.surfels, None, mask, generator=generator)
+    if system.density is not None:
+        system.density_state = system.density.initialize_state(system.surfels.n)
+
+
+@contextlib.contextmanager
+def preserved_random_state() -> Iterator[None]:
+    """Python's, NumPy's and torch's global generators as they were before the block."""
+    python_state, numpy_state = random.getstate(), np.random.get_state()
+    with torch.random.fork_rng(devices=[]):
+        try:
+            yield
+        finally:
+            random.setstate(python_state)
+            np.random.set_state(numpy_state)
+
+
+class _StepClock(L.Callback):
+    """Wall time from one training batch's end to the next."""
+
+    def __init__(self) -> None:
+        self.ends: list[float] = []
+
+    def on_train_batch_end(self, *args: Any, **kwargs: Any) -> None:
+        self.ends.append(time.perf_counter())
+
+
+def probe_config(cfg: DictConfig, surfels: int, steps: int) -> DictConfig:
+    """``cfg`` for a probe of ``steps`` steps at ``surfels`` surfels in the costliest phase."""
+    probe = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+    for key, value in {**PROBE_OVERRIDES, "callbacks.adc.max_surfels": int(surfels),
+                       "trainer.max_steps": int(steps)}.items():
+        if OmegaConf.select(probe, key, default="__absent__") != "__absent__":
+            OmegaConf.update(probe, key, value, merge=False)
+    return probe
+
+
+def measure_step_seconds(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation, surfels: int,
+                         steps: int = PROBE_STEPS, warmup: int = PROBE_WARMUP_STEPS) -> float:
+    """Median wall seconds of a training step of ``cfg``'s system grown to ``surfels`` surfels
+    (a real ``Trainer.fit`` of ``warmup + steps`` steps on a throw-away copy; nothing of the run's
+    own state is touched)."""
+    from moomins.build import build_datamodule, build_system
+
+    probe = probe_config(cfg, surfels, warmup + steps + 1)
+    system = build_system(probe, scene, init)
+    _grow_by_splitting(system, surfels, int(cfg.seed))
+    datamodule = build_datamodule(probe, scene, system)
+    clock = _StepClock()
+    trainer = L.Trainer(max_steps=warmup + steps + 1, accelerator=str(cfg.trainer.accelerator),
+                        devices=cfg.trainer.devices, logger=False, enable_progress_bar=False,
+                        enable_model_summary=False, enable_checkpointing=False, callbacks=[clock],
+                        num_sanity_val_steps=0, limit_val_batches=0)
+    trainer.fit(system, datamodule=datamodule)
+    gaps = [b - a for a, b in zip(clock.ends[warmup:], clock.ends[warmup + 1:])]
+    return float(statistics.median(gaps))
+
+
+def planned_step_seconds(step_seconds: dict[int, float], shape_start_fraction: float) -> float:
+    """The mean seconds per step of a run: the steps before the shape is released at the initial
+    count (the smallest key), the rest at the largest (the cap, an upper bound of the growth)."""
+    first, last = step_seconds[min(step_seconds)], step_seconds[max(step_seconds)]
+    fraction = min(max(float(shape_start_fraction), 0.0), 1.0)
+    return fraction * first + (1.0 - fraction) * last
+
+
+def steps_for_budget(budget_s: float, step_s: float) -> int:
+    """The whole steps that fit in ``budget_s`` at ``step_s`` each; ConfigError when not one does."""
+    steps = int(math.floor(float(budget_s) / float(step_s)))
+    if steps < 1:
+        raise ConfigError(f"trainer.time_budget_s={budget_s:g} is shorter than one training step here "
+                          f"({step_s:.3f} s); fix: a larger trainer.time_budget_s, or trainer.time_budget_s=null "
+                          f"and trainer.max_steps=N")
+    return steps
+
+
+def read_plan(run_dir: Path) -> Optional[TimeBudgetPlan]:
+    """The plan saved in ``run_dir`` (None when there is none)."""
+    path = Path(run_dir) / PLAN_FILE
+    if not path.is_file():
+        return None
+    try:
+        return TimeBudgetPlan.from_dict(json.loads(path.read_text()))
+    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise ConfigError(f"{path}: not a time-budget plan ({exc}); remove the run folder or start the run again "
+                          f"with overwrite=true") from None
+
+
+def make_plan(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation) -> TimeBudgetPlan:
+    """Probe the step time at the initial surfel count and at the density cap; plan the steps."""
+    from moomins.build import build_surfels, model_config
+
+    started = time.perf_counter()
+    model = model_config(cfg)
+    initial = build_surfels(init, model.surfels, scene.channels, int(cfg.seed)).n
+    counts = {initial}
+    if str(cfg.callbacks.adc.mode) != "off":
+        counts.add(max(initial, int(cfg.callbacks.adc.max_surfels)))
+    seconds = {n: measure_step_seconds(cfg, scene, init, n) for n in sorted(counts)}
+    step_s = planned_step_seconds(seconds, float(model.shape_start_fraction))
+    budget = float(cfg.trainer.time_budget_s)
+    return TimeBudgetPlan(budget_s=budget, step_seconds={str(n): round(s, 5) for n, s in seconds.items()},
+                          shape_start_fraction=float(model.shape_start_fraction), planned_step_s=round(step_s, 5),
+                          max_steps=steps_for_budget(budget, step_s), probe_s=round(time.perf_counter() - started, 2))
+
+
+def plan_run(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation, run_dir: Path) -> Optional[TimeBudgetPlan]:
+    """With ``trainer.time_budget_s`` set: the run's plan, and ``cfg.trainer.max_steps`` set to it.
+
+    A resumed run (``resume=RUN``) reads the plan its start saved and keeps its (possibly grown)
+    ``trainer.max_steps``; a new run probes, saves ``RUN/time_budget.json`` and records the steps
+    in the folder's saved config. None without a budget."""
+    if cfg.trainer.get("time_budget_s") is None:
+        return None
+    run_dir = Path(run_dir)
+    if cfg.get("resume"):
+        plan = read_plan(run_dir)
+        if plan is not None:
+            log.info("trainer.time_budget_s=%g: resumed with the plan of the run's start (%s): %d steps",
+                     plan.budget_s, run_dir / PLAN_FILE, int(cfg.trainer.max_steps))
+            return plan
+    # the probe draws from the global generators: the run goes on from their state before it
+    with preserved_random_state():
+        plan = make_plan(cfg, scene, init)
+    with open_dict(cfg):
+        cfg.trainer.max_steps = plan.max_steps
+    write_json(run_dir / PLAN_FILE, plan.to_dict())
+    record_steps(run_dir, plan.max_steps)
+    log.info("trainer.time_budget_s=%g: a step takes %s s here (surfels: seconds), %.3f s planned -> "
+             "trainer.max_steps=%d (probe %.1f s; saved in %s)", plan.budget_s,
+             ", ".join(f"{n}: {s:.3f}" for n, s in plan.step_seconds.items()), plan.planned_step_s,
+             plan.max_steps, plan.probe_s, run_dir / PLAN_FILE)
+    return plan
+
+
+__all__ = ["TimeBudgetPlan", "plan_run", "make_plan", "read_plan", "measure_step_seconds", "planned_step_seconds",
+           "steps_for_budget", "probe_config", "PLAN_FILE"]

@@ -1,0 +1,90 @@
+"""``trainer.time_budget_s``: the step count planned once from a measured step, saved with the run,
+repeated on resume, and a planned run equal to the same run with that ``trainer.max_steps``."""
+
+from __future__ import annotations
+
+import json
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from moomins import time_budget
+from moomins.datamodules.readers import load_scene
+from moomins.errors import ConfigError
+from moomins.pipeline import train_scene
+from tests.conftest import compose_config
+from tests.lifecycle.runs import small_run, train
+
+
+def test_the_plan_weighs_the_initial_count_before_the_shape_starts_and_the_cap_after() -> None:
+    seconds = {2000: 0.1, 20000: 0.3}
+    assert time_budget.planned_step_seconds(seconds, 0.25) == pytest.approx(0.25 * 0.1 + 0.75 * 0.3)
+    assert time_budget.planned_step_seconds({500: 0.2}, 0.4) == pytest.approx(0.2)
+    assert time_budget.steps_for_budget(10.0, 0.3) == 33
+    with pytest.raises(ConfigError, match="trainer.time_budget_s=0.1 is shorter than one training step"):
+        time_budget.steps_for_budget(0.1, 0.3)
+
+
+def test_the_probe_leaves_the_global_generators_as_it_found_them() -> None:
+    random.seed(3), np.random.seed(3), torch.manual_seed(3)
+    expected = (random.random(), np.random.rand(), torch.rand(1).item())
+    random.seed(3), np.random.seed(3), torch.manual_seed(3)
+    with time_budget.preserved_random_state():
+        random.random(), np.random.rand(5), torch.rand(7)
+    assert (random.random(), np.random.rand(), torch.rand(1).item()) == expected
+
+
+def _outputs(run: Path) -> tuple[dict, dict]:
+    return json.loads((run / "poses.json").read_text()), json.loads((run / "metrics.json").read_text())
+
+
+def test_a_budgeted_run_is_the_run_of_its_planned_steps(tiny_die_scene_dir: Path, tmp_path: Path) -> None:
+    overrides = small_run(tiny_die_scene_dir, 3, "trainer.log_every_n_steps=1")
+    cfg = compose_config([*overrides, "trainer.time_budget_s=1.5"])
+    train_scene(cfg, load_scene(cfg.data), tmp_path / "budget")
+    plan = time_budget.read_plan(tmp_path / "budget")
+    poses, metrics = _outputs(tmp_path / "budget")
+    assert plan is not None and plan.max_steps >= 1 and metrics["steps"] == plan.max_steps
+    assert set(plan.step_seconds) == {"100", "20000"}  # the initial count and density control's cap
+    assert plan.planned_step_s * plan.max_steps <= 1.5 < plan.planned_step_s * (plan.max_steps + 1)
+    assert metrics["time_budget"]["max_steps"] == plan.max_steps and metrics["time_budget"]["optimisation_s"] > 0
+    assert "time_budget_probe" in metrics["timings"]
+
+    same = compose_config([*overrides[:-1], f"trainer.max_steps={plan.max_steps}"])
+    train_scene(same, load_scene(same.data), tmp_path / "steps")
+    poses_steps, metrics_steps = _outputs(tmp_path / "steps")
+    assert metrics_steps["time_budget"] is None
+    assert poses == poses_steps  # the probe changed nothing of the run: same draws, same steps
+    assert metrics["final"]["mre_deg"] == metrics_steps["final"]["mre_deg"]
+
+
+def test_the_plan_is_saved_in_the_run_config_and_a_resume_repeats_it(tiny_die_scene_dir: Path, tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    run = tmp_path / "run"
+    done = train(*small_run(tiny_die_scene_dir, 3), "trainer.time_budget_s=1", "callbacks.adc.mode=off",
+                 f"hydra.run.dir={run}")
+    assert done.returncode == 0, done.stderr[-3000:]
+    plan = time_budget.read_plan(run)
+    assert plan is not None and set(plan.step_seconds) == {"100"}  # no growth: one count
+    saved = OmegaConf.load(run / ".hydra" / "config.yaml")
+    assert saved.trainer.max_steps == plan.max_steps == json.loads((run / "metrics.json").read_text())["steps"]
+
+    # resuming reads the plan of the start and never probes again
+    def no_probe(*args: object) -> None:
+        raise AssertionError("a resumed run probed the step time again")
+
+    monkeypatch.setattr(time_budget, "make_plan", no_probe)
+    cfg = OmegaConf.merge(saved, {"resume": str(run)})
+    assert time_budget.plan_run(cfg, None, None, run) == plan  # type: ignore[arg-type]
+    assert cfg.trainer.max_steps == plan.max_steps
+
+
+def test_a_budget_below_one_step_is_refused_before_training(tiny_die_scene_dir: Path, tmp_path: Path) -> None:
+    done = train(*small_run(tiny_die_scene_dir, 3), "trainer.time_budget_s=0.000001", f"hydra.run.dir={tmp_path / 'r'}")
+    assert done.returncode == 2, done.stderr[-3000:]
+    assert "trainer.time_budget_s=1e-06 is shorter than one training step" in done.stderr
+    assert not (tmp_path / "r" / "metrics.json").exists()

@@ -187,6 +187,9 @@ class Schedule:
     removal_steps: tuple[int, ...]
     removal_every: int  # 0: only at removal_steps
     depth_search_steps: tuple[int, ...] = ()
+    # the steps over which the decaying rates go from initial to final: the run's own length with
+    # schedule_scale "auto"; reference_steps x scale with an explicit scale (None: max_steps)
+    lr_decay_steps: Optional[int] = None
 
     @classmethod
     def build(cls, model: ModelConfig, adc: DensityConfig, removal: RemovalConfig, max_steps: int,
@@ -225,6 +228,7 @@ class Schedule:
             removal_every=int(removal.every_n_steps) if removal.enabled else 0,
             depth_search_steps=fraction_steps(depth_search, max_steps)
             if depth_search is not None and depth_search.enabled else (),
+            lr_decay_steps=max(int(round(model.reference_steps * scale)), 1),
         )
 
     def phase(self, step: int) -> Phase:
@@ -243,8 +247,12 @@ class Schedule:
     def learning_rate(self, group: str, phase: Phase, initial: float, extent: float) -> float:
         """The learning rate of the parameter group ``group`` in the training step of ``phase``.
 
-        0 while the phase freezes the group; the exponential decay over the run for the decaying
-        groups (the position rates in units of the canonical ``extent``); else ``initial``.
+        0 while the phase freezes the group; for the decaying groups the exponential decay over
+        ``lr_decay_steps`` (the position rates in units of the canonical ``extent``); else
+        ``initial``. Like every step count of the reference schedule, the decay's length is
+        ``reference_steps`` x the schedule's scale: the run's length with "auto", and with an
+        explicit scale the reference's own per-step decay, so that ``model.schedule_scale=1
+        trainer.max_steps=N`` runs exactly the first N steps of the 30k schedule.
         """
         if not phase.moves(group):
             return 0.0
@@ -253,7 +261,7 @@ class Schedule:
         start, end = self.lr_decay[group]
         if group == "means":
             start, end = start * extent, end * extent
-        return exponential_lr(start, end, phase.step, self.max_steps)
+        return exponential_lr(start, end, phase.step, self.lr_decay_steps or self.max_steps)
 
     def events(self, step: int) -> Events:
         """What happens once ``step`` steps are done."""

@@ -96,6 +96,27 @@ def test_schedule_scale_must_be_auto_or_a_number() -> None:
     assert own.density.densify_from == 5
 
 
+def test_an_explicit_scale_of_one_runs_the_first_steps_of_the_reference_schedule() -> None:
+    """Rates, phases and density events of a 600-step run at scale 1 are those of the 30k run's
+    first 600 steps (the rates' decay too); with "auto" the decay spans the run."""
+    model = ModelConfig(schedule_scale=1.0, shape_start_fraction=0.0, pose_start_fraction=0.0,
+                        coarse_to_fine=CoarseToFineConfig(sigma_rel=0.0))  # fractions are of the run
+    short = Schedule.build(model, DensityConfig(), RemovalConfig(enabled=False), 600, 40.0)
+    whole = Schedule.build(model, DensityConfig(), RemovalConfig(enabled=False), 30000, 40.0)
+    assert short.lr_decay_steps == whole.lr_decay_steps == 30000
+    for step in (0, 250, 599):
+        for group in ("means", "pose_rotation", "pose_translation"):
+            assert short.learning_rate(group, short.phase(step), 1.0, 2.0) == \
+                whole.learning_rate(group, whole.phase(step), 1.0, 2.0)
+        assert short.phase(step) == whole.phase(step)
+    assert [short.events(k).densify for k in range(600)] == [whole.events(k).densify for k in range(600)]
+    rate = short.learning_rate("pose_rotation", short.phase(599), 1.0, 1.0)
+    assert rate == pytest.approx(1e-3 * (1e-2) ** (599 / 30000))  # 1e-3 -> 1e-5 over 30k steps
+    auto = Schedule.build(ModelConfig(), DensityConfig(), RemovalConfig(enabled=False), 600, 40.0)
+    assert auto.lr_decay_steps == 600
+    assert auto.learning_rate("pose_rotation", auto.phase(600), 1.0, 1.0) == pytest.approx(1e-5)
+
+
 def test_gaussian_dropout_lasts_the_whole_run_unless_it_is_told_to_stop() -> None:
     paper = Schedule.build(ModelConfig(), DensityConfig(), RemovalConfig(), 1000, object_px=40.0)
     assert paper.phase(0).gaussian_dropout and paper.phase(999).gaussian_dropout

@@ -113,7 +113,9 @@ class ModelConfig:
     """The MooMIns model (Sec. 4 of the paper) and moomins' additions to it."""
 
     reference_steps: int = 30000
-    schedule_scale: Union[int, float, str] = "auto"  # auto | a number
+    # auto (the reference schedule's step counts and rate decay stretched to trainer.max_steps) | a
+    # number: those step counts x it (1: the run is the first max_steps steps of the reference run)
+    schedule_scale: Union[int, float, str] = "auto"
     surfels: SurfelConfig = field(default_factory=SurfelConfig)
     instance_dropout: float = 0.6  # r_j
     gaussian_dropout: float = 0.3  # r_i

@@ -12,7 +12,10 @@
   aligns camera-in-object positions, p_gt ~ s R p_est + t, i.e. its Sim(3) ``alignment`` maps
   points of the ESTIMATED object frame into the GT object frame; applied to the estimated mesh's
   vertices it is exactly the start that ``chamfer_distance(init_sim3=...)`` expects
-  (x_gt = s R x_est + t), then refined by similarity ICP. Without an alignment (no GT poses)
+  (x_gt = s R x_est + t), then refined by similarity ICP. The alignment's translation holds the
+  instances' rotation errors times their camera distance, so the same rotation and scale with
+  the meshes' centroids matched is tried too, and ICP refines whichever places the mesh nearer
+  the GT surface (:func:`moomins.eval.chamfer.best_start`). Without an alignment (no GT poses)
   ICP starts from matching centroids and RMS radii. An ICP whose scale runs away (outside
   x0.5–x2 of the start: it can shrink the estimate onto a patch of the GT surface) is rejected
   and d_c is measured at the start instead, with a warning.
@@ -31,6 +34,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Optional
+
+import numpy as np
 
 from moomins.configs.callbacks import MeshEvalConfig
 from moomins.eval.mesh import extract_mesh, write_mesh
@@ -114,9 +119,19 @@ class MeshEvaluator:
 
     def _chamfer(self, mesh: Any, alignment: Optional[tuple], stage: str) -> Any:
         """d_c from the pose alignment (or the moment start), ICP-refined where that is sane."""
-        from moomins.eval.chamfer import chamfer_distance, moment_init
+        from moomins.eval.chamfer import best_start, centroid_start, chamfer_distance, moment_init
 
-        start = alignment if alignment is not None else moment_init(mesh, self.gt_mesh)
+        if alignment is None:
+            start = moment_init(mesh, self.gt_mesh)
+        else:
+            # the pose alignment's origin is only as good as the rotations times the camera distance
+            centred = centroid_start(mesh, self.gt_mesh, alignment)
+            chosen, errors = best_start(mesh, self.gt_mesh, [alignment, centred])
+            start = (alignment, centred)[chosen]
+            if chosen == 1:
+                log.info("mesh at %s: registered from the pose alignment's rotation and scale with the centroids "
+                         "matched (%.3g from the GT surface; the pose alignment's own translation, %.3g away: "
+                         "%.3g)", stage, errors[1], float(np.linalg.norm(centred[2] - alignment[2])), errors[0])
         if not self.config.icp:
             return chamfer_distance(mesh, self.gt_mesh, init_sim3=start, icp=False)
         refined = chamfer_distance(mesh, self.gt_mesh, init_sim3=start, icp=True)

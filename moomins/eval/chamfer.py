@@ -21,7 +21,9 @@ on the other mesh's triangles, both ways — with these differences:
   samples 50 000 at random); d_c always uses all vertices.
 * the initial pose: the paper does not say how CloudCompare's ICP was started; ours starts
   from the pose alignment when given, else from matching the meshes' area-weighted centroids
-  and RMS radii.
+  and RMS radii. The run's evaluator (:mod:`moomins.callbacks.mesh_eval`) also tries the pose
+  alignment's rotation and scale with the centroids matched (:func:`centroid_start`) and refines
+  the start that places the estimate nearer the GT surface (:func:`best_start`).
 """
 
 from __future__ import annotations
@@ -84,6 +86,40 @@ def moment_init(mesh_est: MeshLike, mesh_gt: MeshLike, with_scale: bool = True) 
     (me, re), (mg, rg) = _moments(Ve, Fe), _moments(Vg, Fg)
     s = rg / re if with_scale and re > 0 else 1.0
     return s, np.eye(3), mg - s * me
+
+
+def centroid_start(mesh_est: MeshLike, mesh_gt: MeshLike, start: Sim3) -> Sim3:
+    """``start``'s scale and rotation, with the translation that matches the meshes' area-weighted
+    centroids.
+
+    Why: the pose alignment fixes the estimated object frame's origin only through the camera
+    centres of the instances, each ~|t| from it, so its translation carries |t| x the rotation
+    errors / sqrt(J): with 8 dice at 600 mm and 2.8 deg it was 19 mm off on a die of 37 mm (the
+    pose alignment put a good mesh 10 mm from the GT, and ICP from there collapsed its scale)."""
+    (Ve, Fe), (Vg, Fg) = _vertices_faces(mesh_est), _vertices_faces(mesh_gt)
+    (me, _), (mg, _) = _moments(Ve, Fe), _moments(Vg, Fg)
+    s, R = float(start[0]), np.asarray(start[1], float)
+    return s, R, mg - s * R @ me
+
+
+def placement_error(mesh_est: MeshLike, gt_surface: "TriangleSurface", start: Sim3, samples: int = 4000,
+                    seed: int = 0) -> float:
+    """Mean distance to the GT surface of a sample of the estimate's vertices placed by ``start``:
+    which of several starts to refine (the scale is the same for all of them, so one side is enough)."""
+    Ve, Fe = _vertices_faces(mesh_est)
+    used = np.unique(Fe)
+    if len(used) > samples:
+        used = np.random.default_rng(seed).choice(used, samples, replace=False)
+    s, R, t = float(start[0]), np.asarray(start[1], float), np.asarray(start[2], float)
+    return float(gt_surface.closest(s * Ve[used] @ R.T + t)[0].mean())
+
+
+def best_start(mesh_est: MeshLike, mesh_gt: MeshLike, starts: list[Sim3]) -> tuple[int, list[float]]:
+    """The index of the start that places the estimate nearest the GT surface, and every start's error."""
+    Vg, Fg = _vertices_faces(mesh_gt)
+    surface = TriangleSurface(Vg, Fg)
+    errors = [placement_error(mesh_est, surface, start) for start in starts]
+    return int(np.argmin(errors)), errors
 
 
 def chamfer_distance(

@@ -92,3 +92,23 @@ def test_a_runaway_icp_scale_falls_back_to_the_pose_alignment(tmp_path: Path, mo
                                                                             voxels_per_radius=15)))
     out = evaluator(_System(), "final", alignment)
     assert calls == [True, False] and out.chamfer == 1.0
+
+
+def test_a_pose_alignment_with_its_origin_off_is_registered_from_the_centroids(tmp_path: Path) -> None:
+    """The pose alignment's translation holds the rotation errors x the camera distance (19 mm on
+    a 37 mm die with 8 instances): a mesh that is right must still measure as right."""
+    gt, (s, R, t) = _gt_and_alignment()
+    off = (s, R, t + np.array([0.5, -0.4, 0.3]) * s)  # half the box's half-length and more, each axis
+    options = MeshOptions(n_views=60, resolution=64, voxels_per_radius=30)
+    system = _System()
+    for icp in (False, True):
+        out = MeshEvaluator(tmp_path, gt, MeshEvalConfig(mesh=options, icp=icp))(system, "final", off)
+        assert out.chamfer is not None and out.chamfer < 0.03 * s, (icp, out)
+    # a right alignment stays the start (the centroids of a partial or noisy mesh are not better)
+    from moomins.eval.chamfer import best_start, centroid_start
+    import trimesh
+
+    mesh = trimesh.load(tmp_path / "mesh.ply")
+    _, errors = best_start(mesh, gt, [(s, R, t), centroid_start(mesh, gt, off)])
+    assert errors[0] < 0.03 * s and errors[1] < 0.03 * s
+    assert best_start(mesh, gt, [off, (s, R, t)])[0] == 1

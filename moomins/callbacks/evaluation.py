@@ -8,7 +8,9 @@ reports), each stage has MRE / MTE with the object's symmetries from the scene's
 practice; equal to evo's for an object without symmetries). An axially symmetric part's turn
 about its axis is invisible in any photo, so only the symmetric numbers can reach zero there.
 And ``mte_obj``: the mean distance between each instance's object position in the camera frame and
-the truth's, under the same alignment (:func:`moomins.eval.poses.object_position_errors`). evo's MTE
+the truth's (:func:`moomins.eval.poses.object_position_errors`), with the alignment's rotation and
+the object frame's scale and origin fitted to the positions (:func:`~moomins.eval.poses.position_alignment`:
+the camera-centre alignment's origin holds |t| x the rotation errors). evo's MTE
 measures camera centres in the object frames, which move by |t| x the rotation error (about 21 mm
 per degree at 1.2 m); the paper's XYZ table (Init MTE exactly 30.00 mm under 5-degree rotation
 noise, 0.75 mm at 0.46 degrees) can only be this object-position error.
@@ -35,7 +37,7 @@ import torch
 
 from moomins.callbacks.mesh_eval import MeshEvaluator, MeshMeasurement
 from moomins.eval.correspondence import match_by_iou
-from moomins.eval.poses import errors_under_alignment, object_position_errors, pose_errors
+from moomins.eval.poses import errors_under_alignment, object_position_errors, pose_errors, position_alignment
 from moomins.geometry import DegenerateAlignmentError
 from moomins.scene import MultiInstanceScene
 
@@ -141,7 +143,8 @@ class PoseEvaluator:
         re = np.full(len(R), np.nan)
         te = np.full(len(R), np.nan)
         re[matched], te[matched] = per_all
-        placed = float(object_position_errors(R[use], t[use], gt_t, errors.alignment).mean())
+        gauge = position_alignment(R[use], t[use], gt_t, errors.alignment)
+        placed = float(object_position_errors(R[use], t[use], gt_t, gauge).mean())
         return PoseMetrics(errors.mre_deg, errors.mte, re, te, errors.alignment, symmetric.mre_deg, symmetric.mte,
                            placed)
 

@@ -284,6 +284,31 @@ def object_position_errors(
     return np.linalg.norm(placed - gt_t, axis=-1)
 
 
+def position_alignment(
+    est_R: np.ndarray | torch.Tensor,
+    est_t: np.ndarray | torch.Tensor,
+    gt_t: np.ndarray | torch.Tensor,
+    alignment: tuple,
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """``alignment``'s rotation Q with the scale and origin (s, c) fitted to the object positions:
+    min over (s, c) of sum_j |s t_j - R_j Q^T c - t_gt,j|^2 (linear least squares, 4 unknowns).
+
+    Why: the object frame's scale and origin are a gauge. The pose alignment fits them to camera
+    centres, each |t| from its object, so its origin carries |t| x the rotation errors / sqrt(J)
+    (19 mm with 8 dice at 600 mm and 2.8 degrees, more than the positions' own error), and
+    :func:`object_position_errors` would measure that lever arm. Fitted to the positions, the
+    gauge is what the positions themselves say; the rotation (well fixed by the J rotations)
+    stays the pose alignment's."""
+    est_R, est_t, gt_t = map(_as_f64, (est_R, est_t, gt_t))
+    _, Q, _ = _as_tuple(alignment)
+    J = len(est_t)
+    A = np.zeros((J, 3, 4))
+    A[:, :, 0] = est_t
+    A[:, :, 1:] = -est_R @ Q.T
+    solution, *_ = np.linalg.lstsq(A.reshape(3 * J, 4), gt_t.reshape(3 * J), rcond=None)
+    return float(solution[0]), Q, solution[1:]
+
+
 def _as_tuple(sim3: tuple) -> tuple[float, np.ndarray, np.ndarray]:
     s, R, t = sim3
     return float(s), np.asarray(R, dtype=np.float64), np.asarray(t, dtype=np.float64)

@@ -273,3 +273,29 @@ def test_object_positions_give_the_translation_noise_and_ignore_the_gauge() -> N
     errors = pose_errors(turned_R, gt_t, gt_R, gt_t)
     assert errors.mte > 30.0  # 5 degrees at 600-900 mm move the camera centres by ~50-80 mm
     assert object_position_errors(turned_R, gt_t, gt_t, errors.alignment).mean() < 0.2 * errors.mte
+
+
+def test_the_position_gauge_is_fitted_to_the_positions_not_to_the_camera_centres() -> None:
+    """8 instances turned by 3 degrees, positions exact: evo's camera-centre alignment puts the
+    object origin off by |t| x the rotation errors, the position gauge finds it again."""
+    from moomins.eval.poses import object_position_errors, position_alignment
+
+    rng = np.random.default_rng(5)
+    gt_R, gt_t = _gt_scene(8, rng)
+    axes = Rotation.random(8, random_state=rng).as_rotvec()
+    turned_R = gt_R @ Rotation.from_rotvec(np.radians(3.0) * axes / np.linalg.norm(axes, axis=1, keepdims=True)).as_matrix()
+    # the estimate in a gauge of its own: x_gt = sigma Q y + c
+    sigma, Q, c = 0.5, Rotation.random(random_state=rng).as_matrix(), np.array([3.0, -9.0, 4.0])
+    R_g, t_g = turned_R @ Q, (gt_t + np.einsum("jab,b->ja", turned_R, c)) / sigma
+    errors = pose_errors(R_g, t_g, gt_R, gt_t)
+    lever = object_position_errors(R_g, t_g, gt_t, errors.alignment).mean()
+    gauge = position_alignment(R_g, t_g, gt_t, errors.alignment)
+    fitted = object_position_errors(R_g, t_g, gt_t, gauge)
+    assert lever > 1.0  # mm: the camera-centre alignment's origin
+    assert fitted.max() < 1e-6 and abs(gauge[0] - sigma) < 1e-9  # (c is under the fitted Q, not the gauge's own)
+    # brute force: no other origin or scale (same rotation) gives smaller squared position errors
+    def cost(sc):  # noqa: ANN001, ANN202
+        return (object_position_errors(R_g, t_g, gt_t, (sc[0], gauge[1], sc[1:])) ** 2).sum()
+    base = np.array([gauge[0], *gauge[2]])
+    for _ in range(50):
+        assert cost(base) <= cost(base + rng.normal(scale=[1e-3, 0.1, 0.1, 0.1])) + 1e-12

@@ -190,6 +190,8 @@ class Schedule:
     # the steps over which the decaying rates go from initial to final: the run's own length with
     # schedule_scale "auto"; reference_steps x scale with an explicit scale (None: max_steps)
     lr_decay_steps: Optional[int] = None
+    # from this step on the decaying rates anneal to their final values by the run's end (None: never)
+    lr_anneal_step: Optional[int] = None
 
     @classmethod
     def build(cls, model: ModelConfig, adc: DensityConfig, removal: RemovalConfig, max_steps: int,
@@ -229,6 +231,8 @@ class Schedule:
             depth_search_steps=fraction_steps(depth_search, max_steps)
             if depth_search is not None and depth_search.enabled else (),
             lr_decay_steps=max(int(round(model.reference_steps * scale)), 1),
+            lr_anneal_step=None if float(model.lr_anneal_fraction) <= 0.0
+            else int(round((1.0 - float(model.lr_anneal_fraction)) * max_steps)),
         )
 
     def phase(self, step: int) -> Phase:
@@ -252,7 +256,9 @@ class Schedule:
         ``initial``. Like every step count of the reference schedule, the decay's length is
         ``reference_steps`` x the schedule's scale: the run's length with "auto", and with an
         explicit scale the reference's own per-step decay, so that ``model.schedule_scale=1
-        trainer.max_steps=N`` runs exactly the first N steps of the 30k schedule.
+        trainer.max_steps=N`` runs exactly the first N steps of the 30k schedule. With
+        ``lr_anneal_step`` the rates then go on from where they are to their final values at the
+        run's last step (``model.lr_anneal_fraction``).
         """
         if not phase.moves(group):
             return 0.0
@@ -261,7 +267,13 @@ class Schedule:
         start, end = self.lr_decay[group]
         if group == "means":
             start, end = start * extent, end * extent
-        return exponential_lr(start, end, phase.step, self.lr_decay_steps or self.max_steps)
+        horizon = self.lr_decay_steps or self.max_steps
+        anneal = self.lr_anneal_step
+        if anneal is None or phase.step < anneal:
+            return exponential_lr(start, end, phase.step, horizon)
+        # the landing: from the rate the schedule has at the anneal's start to the final rate
+        reached = exponential_lr(start, end, anneal, horizon)
+        return exponential_lr(reached, end, phase.step - anneal, max(self.max_steps - anneal, 1))
 
     def events(self, step: int) -> Events:
         """What happens once ``step`` steps are done."""

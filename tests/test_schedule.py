@@ -117,6 +117,18 @@ def test_an_explicit_scale_of_one_runs_the_first_steps_of_the_reference_schedule
     assert auto.learning_rate("pose_rotation", auto.phase(600), 1.0, 1.0) == pytest.approx(1e-5)
 
 
+def test_the_anneal_lands_the_rates_from_where_the_schedule_has_them() -> None:
+    model = ModelConfig(schedule_scale=1.0, lr_anneal_fraction=0.25)
+    s = Schedule.build(model, DensityConfig(), RemovalConfig(enabled=False), 2000, 40.0)
+    plain = Schedule.build(ModelConfig(schedule_scale=1.0), DensityConfig(), RemovalConfig(enabled=False), 2000, 40.0)
+    assert s.lr_anneal_step == 1500 and plain.lr_anneal_step is None
+    rate = lambda sch, k: sch.learning_rate("pose_rotation", sch.phase(k), 1.0, 1.0)  # noqa: E731
+    for k in (0, 700, 1500):  # the same as without it up to the anneal's start, continuous there
+        assert rate(s, k) == pytest.approx(rate(plain, k))
+    assert rate(s, 2000) == pytest.approx(1e-5) and rate(plain, 2000) > 7e-4  # 1e-3 x 0.01^(2000/30000)
+    assert all(rate(s, k + 1) < rate(s, k) for k in range(1500, 2000))
+
+
 def test_gaussian_dropout_lasts_the_whole_run_unless_it_is_told_to_stop() -> None:
     paper = Schedule.build(ModelConfig(), DensityConfig(), RemovalConfig(), 1000, object_px=40.0)
     assert paper.phase(0).gaussian_dropout and paper.phase(999).gaussian_dropout

@@ -22,6 +22,7 @@ mask_band_px: 0
 normal_depth: median
 shape_start_fraction: 0.0
 pose_start_fraction: 0.0
+lr_anneal_fraction: 0.0
 centre_on_masks: false
 coarse_to_fine:
   sigma_rel: 0.0

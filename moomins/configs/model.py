@@ -130,6 +130,11 @@ class ModelConfig:
     # paper). Not a training schedule: the fixed-point study (+experiment=fixed_point) fits the
     # object at GT poses first, then releases the poses to see where the loss holds them.
     pose_start_fraction: float = 0.0
+    # Over this last fraction of the run the decaying rates (positions, poses) go on from where the
+    # schedule has them down to their final values (0: off, the paper). For a run that is the
+    # first steps of the reference schedule (schedule_scale=1), whose rates are still near their
+    # starting values at its end: the poses land instead of jittering at ~1e-3.
+    lr_anneal_fraction: float = 0.0
     # Before the first step, move each instance parallel to the image plane so that the object's
     # centre projects on its mask's centroid (moomins/init/priors/mask_centring.py; not in the paper).
     # The initial evaluation ("init" in metrics.json) sees the centred poses.

@@ -5,14 +5,14 @@ Every schedule of a run (rates, phases, density control, removal checks) is laid
 ``trainer.max_steps``, so a budget cannot end a run early without changing what the run is. The
 step count is therefore planned before the first step and never changed afterwards:
 
-1. a probe (:func:`measure_step_seconds`) times a few real ``Trainer.fit`` steps of a throw-away
-   copy of the run's system, in the costliest phase a run repeats (every loss term on, shape
-   free, specular shading; the same probe as ``benchmarks/train_step.py``), at the initial
-   surfel count and, when density control can grow the object, at its cap
-   (``callbacks.adc.max_surfels``);
-2. :func:`planned_step_seconds` weighs the two: the steps before the shape is released
-   (``model.shape_start_fraction``) at the initial count, the rest at the cap (an upper bound:
-   the object grows towards the cap over the density window);
+1. the run's phases as its schedule lays them out (:func:`run_phases`): the blurred coarse
+   phase, the sharp steps while the shape is held, the rest with the shape free. A probe
+   (:func:`measure_step_seconds`) times a few real ``Trainer.fit`` steps of a throw-away copy of
+   the run's system in each (poses free, specular shading, every loss term on), the last at
+   density control's cap (``callbacks.adc.max_surfels``; an upper bound: the object grows
+   towards it). Why phases: a blurred step compares every pixel and cost 4-5x a sharp one on 8
+   dice at 640x480 (600 against 135 ms), and one probe of the late step planned a run 2x too long;
+2. :func:`planned_step_seconds` weighs the phases' step seconds by their fractions of the run;
 3. ``max_steps = floor(budget / planned step seconds)``, written to ``RUN/time_budget.json``
    and into the folder's saved config (``.hydra/config.yaml``), so ``resume=RUN`` repeats exactly
    that schedule and a run stays deterministic for its seed: the probe leaves the random state as
@@ -54,9 +54,8 @@ log = logging.getLogger("moomins")
 PLAN_FILE = "time_budget.json"
 PROBE_WARMUP_STEPS = 2  # the first steps build caches and the rasterizer's buffers
 PROBE_STEPS = 4  # timed steps per surfel count (their median)
-# The costliest step a run repeats: everything a late step does, from step 0 of the probe.
+# Every probe step a late step of its phase: poses free, specular shading, every loss term.
 PROBE_OVERRIDES = {
-    "model.coarse_to_fine.until_fraction": 0.0, "model.shape_start_fraction": 0.0,
     "model.pose_start_fraction": 0.0, "model.diffuse_warmup_steps": 0,
     "model.loss.start.normal": 0, "model.loss.start.distortion": 0,
     # no opacity pruning: split surfels of a low-opacity sphere fall below the threshold at once,
@@ -72,8 +71,7 @@ class TimeBudgetPlan:
     """What ``trainer.time_budget_s`` decided at the start of a run (``RUN/time_budget.json``)."""
 
     budget_s: float
-    step_seconds: dict[str, float]  # surfel count -> median seconds of a probe step
-    shape_start_fraction: float
+    phases: dict[str, dict[str, float]]  # phase -> {"fraction" of the run, "surfels", "step_s"}
     planned_step_s: float
     max_steps: int
     probe_s: float
@@ -84,6 +82,40 @@ class TimeBudgetPlan:
     @classmethod
     def from_dict(cls, payload: dict[str, Any]) -> "TimeBudgetPlan":
         return cls(**{key: payload[key] for key in cls.__dataclass_fields__})
+
+
+@dataclass(frozen=True)
+class ProbePhase:
+    """A part of the run whose steps cost alike: its fraction of the run, the overrides that make
+    every probe step one of its steps, and the surfel count it is timed at."""
+
+    name: str
+    fraction: float
+    overrides: dict[str, Any]
+    surfels: int
+
+
+def run_phases(model: Any, density_on: bool, initial: int, cap: int) -> list[ProbePhase]:
+    """The run's phases as the schedule lays them out (fractions of the run):
+
+    * ``coarse``: the blurred coarse-to-fine phase (the blurred images and masks are compared on
+      every pixel: 4-5x a sharp step, measured on 8 dice at 640x480), at the initial count;
+    * ``held``: sharp steps while the surfels' shape is held (``shape_start_fraction``), initial count;
+    * ``free``: the rest, at density control's cap (an upper bound: the object grows towards it).
+    """
+    c2f = model.coarse_to_fine
+    coarse = float(c2f.until_fraction) if float(c2f.sigma_rel) > 0 else 0.0
+    shape = float(model.shape_start_fraction)
+    free_surfels = max(initial, cap) if density_on else initial
+    phases = [
+        ProbePhase("coarse", coarse, {"model.coarse_to_fine.until_fraction": 1.0,
+                                      "model.shape_start_fraction": 1.0 if shape >= coarse else 0.0}, initial),
+        ProbePhase("held", max(shape - coarse, 0.0), {"model.coarse_to_fine.until_fraction": 0.0,
+                                                      "model.shape_start_fraction": 1.0}, initial),
+        ProbePhase("free", max(1.0 - max(shape, coarse), 0.0), {"model.coarse_to_fine.until_fraction": 0.0,
+                                                                 "model.shape_start_fraction": 0.0}, free_surfels),
+    ]
+    return [phase for phase in phases if phase.fraction > 0.0]
 
 
 def _grow_by_splitting(system: Any, count: int, seed: int) -> None:
@@ -123,24 +155,27 @@ class _StepClock(L.Callback):
         self.ends.append(time.perf_counter())
 
 
-def probe_config(cfg: DictConfig, surfels: int, steps: int) -> DictConfig:
-    """``cfg`` for a probe of ``steps`` steps at ``surfels`` surfels in the costliest phase."""
+def probe_config(cfg: DictConfig, surfels: int, steps: int, phase: Optional[dict[str, Any]] = None) -> DictConfig:
+    """``cfg`` for a probe of ``steps`` steps at ``surfels`` surfels, every step one of ``phase``'s
+    (overrides; None: shape free and sharp, the late steps)."""
     probe = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
-    for key, value in {**PROBE_OVERRIDES, "callbacks.adc.max_surfels": int(surfels),
-                       "trainer.max_steps": int(steps)}.items():
+    late = {"model.coarse_to_fine.until_fraction": 0.0, "model.shape_start_fraction": 0.0}
+    for key, value in {**PROBE_OVERRIDES, **(late if phase is None else phase),
+                       "callbacks.adc.max_surfels": int(surfels), "trainer.max_steps": int(steps)}.items():
         if OmegaConf.select(probe, key, default="__absent__") != "__absent__":
             OmegaConf.update(probe, key, value, merge=False)
     return probe
 
 
 def measure_step_seconds(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation, surfels: int,
-                         steps: int = PROBE_STEPS, warmup: int = PROBE_WARMUP_STEPS) -> float:
-    """Median wall seconds of a training step of ``cfg``'s system grown to ``surfels`` surfels
-    (a real ``Trainer.fit`` of ``warmup + steps`` steps on a throw-away copy; nothing of the run's
-    own state is touched)."""
+                         phase: Optional[dict[str, Any]] = None, steps: int = PROBE_STEPS,
+                         warmup: int = PROBE_WARMUP_STEPS) -> float:
+    """Median wall seconds of a training step of ``cfg``'s system grown to ``surfels`` surfels, in
+    ``phase`` (:func:`probe_config`): a real ``Trainer.fit`` of ``warmup + steps`` steps on a
+    throw-away copy; nothing of the run's own state is touched."""
     from moomins.build import build_datamodule, build_system
 
-    probe = probe_config(cfg, surfels, warmup + steps + 1)
+    probe = probe_config(cfg, surfels, warmup + steps + 1, phase)
     system = build_system(probe, scene, init)
     _grow_by_splitting(system, surfels, int(cfg.seed))
     datamodule = build_datamodule(probe, scene, system)
@@ -154,12 +189,10 @@ def measure_step_seconds(cfg: DictConfig, scene: MultiInstanceScene, init: Initi
     return float(statistics.median(gaps))
 
 
-def planned_step_seconds(step_seconds: dict[int, float], shape_start_fraction: float) -> float:
-    """The mean seconds per step of a run: the steps before the shape is released at the initial
-    count (the smallest key), the rest at the largest (the cap, an upper bound of the growth)."""
-    first, last = step_seconds[min(step_seconds)], step_seconds[max(step_seconds)]
-    fraction = min(max(float(shape_start_fraction), 0.0), 1.0)
-    return fraction * first + (1.0 - fraction) * last
+def planned_step_seconds(phases: dict[str, dict[str, float]]) -> float:
+    """The mean seconds per step of a run: its phases' step seconds weighted by their fractions."""
+    total = sum(float(p["fraction"]) for p in phases.values())
+    return sum(float(p["fraction"]) * float(p["step_s"]) for p in phases.values()) / max(total, 1e-12)
 
 
 def steps_for_budget(budget_s: float, step_s: float) -> int:
@@ -185,20 +218,19 @@ def read_plan(run_dir: Path) -> Optional[TimeBudgetPlan]:
 
 
 def make_plan(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation) -> TimeBudgetPlan:
-    """Probe the step time at the initial surfel count and at the density cap; plan the steps."""
+    """Probe the step time of each of the run's phases (:func:`run_phases`); plan the steps."""
     from moomins.build import build_surfels, model_config
 
     started = time.perf_counter()
     model = model_config(cfg)
     initial = build_surfels(init, model.surfels, scene.channels, int(cfg.seed)).n
-    counts = {initial}
-    if str(cfg.callbacks.adc.mode) != "off":
-        counts.add(max(initial, int(cfg.callbacks.adc.max_surfels)))
-    seconds = {n: measure_step_seconds(cfg, scene, init, n) for n in sorted(counts)}
-    step_s = planned_step_seconds(seconds, float(model.shape_start_fraction))
+    phases = run_phases(model, str(cfg.callbacks.adc.mode) != "off", initial, int(cfg.callbacks.adc.max_surfels))
+    timed = {phase.name: {"fraction": round(phase.fraction, 4), "surfels": phase.surfels,
+                          "step_s": round(measure_step_seconds(cfg, scene, init, phase.surfels, phase.overrides), 5)}
+             for phase in phases}
+    step_s = planned_step_seconds(timed)
     budget = float(cfg.trainer.time_budget_s)
-    return TimeBudgetPlan(budget_s=budget, step_seconds={str(n): round(s, 5) for n, s in seconds.items()},
-                          shape_start_fraction=float(model.shape_start_fraction), planned_step_s=round(step_s, 5),
+    return TimeBudgetPlan(budget_s=budget, phases=timed, planned_step_s=round(step_s, 5),
                           max_steps=steps_for_budget(budget, step_s), probe_s=round(time.perf_counter() - started, 2))
 
 
@@ -224,12 +256,13 @@ def plan_run(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation, r
         cfg.trainer.max_steps = plan.max_steps
     write_json(run_dir / PLAN_FILE, plan.to_dict())
     record_steps(run_dir, plan.max_steps)
-    log.info("trainer.time_budget_s=%g: a step takes %s s here (surfels: seconds), %.3f s planned -> "
-             "trainer.max_steps=%d (probe %.1f s; saved in %s)", plan.budget_s,
-             ", ".join(f"{n}: {s:.3f}" for n, s in plan.step_seconds.items()), plan.planned_step_s,
-             plan.max_steps, plan.probe_s, run_dir / PLAN_FILE)
+    log.info("trainer.time_budget_s=%g: a step takes %s here, %.3f s planned -> trainer.max_steps=%d (probe "
+             "%.1f s; saved in %s)", plan.budget_s,
+             ", ".join(f"{name} ({p['fraction']:.0%} of the run, {p['surfels']:.0f} surfels) {p['step_s']:.3f} s"
+                       for name, p in plan.phases.items()), plan.planned_step_s, plan.max_steps, plan.probe_s,
+             run_dir / PLAN_FILE)
     return plan
 
 
-__all__ = ["TimeBudgetPlan", "plan_run", "make_plan", "read_plan", "measure_step_seconds", "planned_step_seconds",
-           "steps_for_budget", "probe_config", "PLAN_FILE"]
+__all__ = ["TimeBudgetPlan", "ProbePhase", "run_phases", "plan_run", "make_plan", "read_plan", "measure_step_seconds",
+           "planned_step_seconds", "steps_for_budget", "probe_config", "preserved_random_state", "PLAN_FILE"]

@@ -20,10 +20,20 @@ from tests.conftest import compose_config
 from tests.lifecycle.runs import small_run, train
 
 
-def test_the_plan_weighs_the_initial_count_before_the_shape_starts_and_the_cap_after() -> None:
-    seconds = {2000: 0.1, 20000: 0.3}
-    assert time_budget.planned_step_seconds(seconds, 0.25) == pytest.approx(0.25 * 0.1 + 0.75 * 0.3)
-    assert time_budget.planned_step_seconds({500: 0.2}, 0.4) == pytest.approx(0.2)
+def test_the_plan_weighs_the_phases_of_the_schedule_by_their_fractions() -> None:
+    from moomins.configs.model import CoarseToFineConfig, ModelConfig
+
+    staged = ModelConfig(coarse_to_fine=CoarseToFineConfig(sigma_rel=0.15, until_fraction=0.1), shape_start_fraction=0.6)
+    phases = time_budget.run_phases(staged, density_on=True, initial=2000, cap=20000)
+    assert [(p.name, p.fraction, p.surfels) for p in phases] == [("coarse", 0.1, 2000), ("held", 0.5, 2000),
+                                                                  ("free", 0.4, 20000)]
+    assert phases[0].overrides["model.shape_start_fraction"] == 1.0  # the coarse phase holds the shape too
+    paper = ModelConfig(coarse_to_fine=CoarseToFineConfig(sigma_rel=0.0), shape_start_fraction=0.0)
+    assert [(p.name, p.fraction, p.surfels) for p in time_budget.run_phases(paper, False, 2000, 20000)] == \
+        [("free", 1.0, 2000)]
+    timed = {"coarse": {"fraction": 0.1, "step_s": 0.6}, "held": {"fraction": 0.5, "step_s": 0.1},
+             "free": {"fraction": 0.4, "step_s": 0.2}}
+    assert time_budget.planned_step_seconds(timed) == pytest.approx(0.06 + 0.05 + 0.08)
     assert time_budget.steps_for_budget(10.0, 0.3) == 33
     with pytest.raises(ConfigError, match="trainer.time_budget_s=0.1 is shorter than one training step"):
         time_budget.steps_for_budget(0.1, 0.3)
@@ -49,7 +59,9 @@ def test_a_budgeted_run_is_the_run_of_its_planned_steps(tiny_die_scene_dir: Path
     plan = time_budget.read_plan(tmp_path / "budget")
     poses, metrics = _outputs(tmp_path / "budget")
     assert plan is not None and plan.max_steps >= 1 and metrics["steps"] == plan.max_steps
-    assert set(plan.step_seconds) == {"100", "20000"}  # the initial count and density control's cap
+    # model=moomins: blurred for its first 30 %, shape free from the start (at density control's cap)
+    assert {name: (p["fraction"], p["surfels"]) for name, p in plan.phases.items()} == \
+        {"coarse": (0.3, 100), "free": (0.7, 20000)}
     assert plan.planned_step_s * plan.max_steps <= 1.5 < plan.planned_step_s * (plan.max_steps + 1)
     assert metrics["time_budget"]["max_steps"] == plan.max_steps and metrics["time_budget"]["optimisation_s"] > 0
     assert "time_budget_probe" in metrics["timings"]
@@ -69,7 +81,7 @@ def test_the_plan_is_saved_in_the_run_config_and_a_resume_repeats_it(tiny_die_sc
                  f"hydra.run.dir={run}")
     assert done.returncode == 0, done.stderr[-3000:]
     plan = time_budget.read_plan(run)
-    assert plan is not None and set(plan.step_seconds) == {"100"}  # no growth: one count
+    assert plan is not None and {p["surfels"] for p in plan.phases.values()} == {100}  # no growth: one count
     saved = OmegaConf.load(run / ".hydra" / "config.yaml")
     assert saved.trainer.max_steps == plan.max_steps == json.loads((run / "metrics.json").read_text())["steps"]
 

@@ -175,3 +175,20 @@ def test_model_paper_is_exactly_the_papers_schedule() -> None:
     assert dict(paper.loss.start) == {"photometric": 0, "mask": 0, "normal": 7000, "distortion": 3000}
     default = compose_config([]).model
     assert OmegaConf.to_container(default) != OmegaConf.to_container(paper)
+
+
+def test_model_unscaled_is_the_paper_run_as_the_first_steps_of_its_schedule() -> None:
+    from moomins.build import build_schedule, callbacks_config, model_config
+
+    cfg = compose_config(["model=unscaled", "trainer.max_steps=1200"])
+    paper = compose_config(["model=paper"]).model
+    unscaled = cfg.model
+    assert unscaled.schedule_scale == 1.0 and unscaled.surfels.albedo_init == "project"
+    differs = {key for key in paper if paper[key] != unscaled[key]}
+    assert differs == {"schedule_scale", "surfels"}
+    assert {k for k in paper.surfels if paper.surfels[k] != unscaled.surfels[k]} == {"albedo_init"}
+    class _Scene:  # the schedule only needs the instance size
+        J, visible_masks = 0, None
+    schedule = build_schedule(model_config(cfg), callbacks_config(cfg), 1200, _Scene())  # type: ignore[arg-type]
+    assert schedule.lr_decay_steps == 30000 and schedule.diffuse_until_step == 700
+    assert schedule.loss_starts["distortion"] == 3000 and schedule.density.densify_from == 500

@@ -5,7 +5,7 @@
 defaults:
   - base_train
   - data: synthetic
-  - model: staged  # the default: see conf/model/staged.yaml for the measurements behind it
+  - model: unscaled  # the default: see conf/model/unscaled.yaml for the measurements behind it
   - rasterizer: auto
   - init: gt_noise
   - segmenter: gt

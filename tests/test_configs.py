@@ -150,7 +150,9 @@ def test_ablations_change_what_they_name() -> None:
     assert model_config(_composed("ablation", "no_gaussian_dropout")).gaussian_dropout == 0.0
     assert model_config(_composed("ablation", "no_far")).illumination.use_far is False
     assert callbacks_config(_composed("ablation", "no_removal")).instance_removal.enabled is False
-    assert model_config(_composed("experiment", "demo")).coarse_to_fine.translation_only is True
+    demo = model_config(_composed("experiment", "demo"))  # the default model, unscaled
+    assert demo.schedule_scale == 1.0 and demo.surfels.albedo_init == "project"
+    assert model_config(_composed("experiment", "xyz_synth")).coarse_to_fine.translation_only is True  # staged
 
 
 

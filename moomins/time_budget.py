@@ -12,8 +12,13 @@ step count is therefore planned before the first step and never changed afterwar
    density control's cap (``callbacks.adc.max_surfels``; an upper bound: the object grows
    towards it). Why phases: a blurred step compares every pixel and cost 4-5x a sharp one on 8
    dice at 640x480 (600 against 135 ms), and one probe of the late step planned a run 2x too long;
-2. :func:`planned_step_seconds` weighs the phases' step seconds by their fractions of the run;
-3. ``max_steps = floor(budget / planned step seconds)``, written to ``RUN/time_budget.json``
+2. :func:`predicted_seconds` adds up the steps of the schedule at their phases' seconds; in the
+   free phase the object grows at each densification of the schedule (``GROWTH_PER_DENSIFY``, up
+   to the cap) and a step's seconds follow the count between the free phase's two probes (at the
+   initial count and at the cap). Why: a slowly growing object (model=unscaled) planned at the cap
+   used 28 % of its budget (809 steps at 0.519 s planned, 118 s taken, 40 dice at 640x480);
+3. ``max_steps`` = the most steps whose predicted seconds fit the budget (a search over the length,
+   as the schedule scales with it), written to ``RUN/time_budget.json``
    and into the folder's saved config (``.hydra/config.yaml``), so ``resume=RUN`` repeats exactly
    that schedule and a run stays deterministic for its seed: the probe leaves the random state as
    it found it (:func:`preserved_random_state`), and a planned run equals the same run with
@@ -54,6 +59,10 @@ log = logging.getLogger("moomins")
 PLAN_FILE = "time_budget.json"
 PROBE_WARMUP_STEPS = 2  # the first steps build caches and the rasterizer's buffers
 PROBE_STEPS = 4  # timed steps per surfel count (their median)
+# How much density control grows the object at one densification, for the plan (the cap bounds
+# it): measured 15-45 % per densification (8 dice: 2000 -> 2662 -> 3567 -> 4532 -> 6107 -> 7503 ->
+# 8877 under model=unscaled; 40 dice 2000 -> 8 511 in 10; the demo 2000 -> 13 062 in 5).
+GROWTH_PER_DENSIFY = 0.35
 # Every probe step a late step of its phase: poses free, specular shading, every loss term.
 PROBE_OVERRIDES = {
     "model.pose_start_fraction": 0.0, "model.diffuse_warmup_steps": 0,
@@ -71,7 +80,8 @@ class TimeBudgetPlan:
     """What ``trainer.time_budget_s`` decided at the start of a run (``RUN/time_budget.json``)."""
 
     budget_s: float
-    phases: dict[str, dict[str, float]]  # phase -> {"fraction" of the run, "surfels", "step_s"}
+    # phase -> {"fraction" of the run, "surfels", "step_s"; the free phase also "step_s_initial"}
+    phases: dict[str, dict[str, float]]
     planned_step_s: float
     max_steps: int
     probe_s: float
@@ -189,10 +199,30 @@ def measure_step_seconds(cfg: DictConfig, scene: MultiInstanceScene, init: Initi
     return float(statistics.median(gaps))
 
 
-def planned_step_seconds(phases: dict[str, dict[str, float]]) -> float:
-    """The mean seconds per step of a run: its phases' step seconds weighted by their fractions."""
-    total = sum(float(p["fraction"]) for p in phases.values())
-    return sum(float(p["fraction"]) * float(p["step_s"]) for p in phases.values()) / max(total, 1e-12)
+def predicted_seconds(schedule: Any, phases: dict[str, dict[str, float]], initial: int, cap: int,
+                      growth: float = GROWTH_PER_DENSIFY) -> float:
+    """The seconds of the optimisation steps of ``schedule``: each step at its phase's measured
+    seconds; in the ``free`` phase the surfel count starts at ``initial``, grows by ``growth`` at
+    each of the schedule's densifications up to ``cap``, and a step's seconds are interpolated
+    linearly in the count between the probes at ``initial`` and at ``cap``."""
+    def seconds(name: str) -> float:
+        return float(phases[name]["step_s"]) if name in phases else 0.0
+
+    coarse_until = schedule.blur_until_step if schedule.blur_start_px > 0 else 0
+    shape_start = max(schedule.shape_start_step, coarse_until)
+    total = seconds("coarse") * min(coarse_until, schedule.max_steps)
+    total += seconds("held") * max(min(shape_start, schedule.max_steps) - coarse_until, 0)
+    free = phases.get("free")
+    if free is None:
+        return total
+    low, high = float(free.get("step_s_initial", free["step_s"])), float(free["step_s"])
+    count = float(initial)
+    for step in range(shape_start, schedule.max_steps):
+        span = max(cap - initial, 1)
+        total += low + (high - low) * min(max((count - initial) / span, 0.0), 1.0)
+        if schedule.events(step + 1).densify:
+            count = min(float(cap), count * (1.0 + growth))
+    return total
 
 
 def steps_for_budget(budget_s: float, step_s: float) -> int:
@@ -218,20 +248,39 @@ def read_plan(run_dir: Path) -> Optional[TimeBudgetPlan]:
 
 
 def make_plan(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation) -> TimeBudgetPlan:
-    """Probe the step time of each of the run's phases (:func:`run_phases`); plan the steps."""
-    from moomins.build import build_surfels, model_config
+    """Probe the step time of each of the run's phases (:func:`run_phases`; the free phase at the
+    initial count and at the cap); the most steps whose :func:`predicted_seconds` fit the budget."""
+    from moomins.build import build_schedule, build_surfels, callbacks_config, model_config
 
     started = time.perf_counter()
-    model = model_config(cfg)
+    model, callbacks = model_config(cfg), callbacks_config(cfg)
     initial = build_surfels(init, model.surfels, scene.channels, int(cfg.seed)).n
-    phases = run_phases(model, str(cfg.callbacks.adc.mode) != "off", initial, int(cfg.callbacks.adc.max_surfels))
-    timed = {phase.name: {"fraction": round(phase.fraction, 4), "surfels": phase.surfels,
-                          "step_s": round(measure_step_seconds(cfg, scene, init, phase.surfels, phase.overrides), 5)}
-             for phase in phases}
-    step_s = planned_step_seconds(timed)
+    density_on = str(cfg.callbacks.adc.mode) != "off"
+    cap = max(initial, int(cfg.callbacks.adc.max_surfels)) if density_on else initial
+    timed: dict[str, dict[str, float]] = {}
+    for phase in run_phases(model, density_on, initial, cap):
+        timed[phase.name] = {"fraction": round(phase.fraction, 4), "surfels": phase.surfels,
+                             "step_s": round(measure_step_seconds(cfg, scene, init, phase.surfels, phase.overrides), 5)}
+        if phase.name == "free" and phase.surfels != initial:
+            timed[phase.name]["step_s_initial"] = round(
+                measure_step_seconds(cfg, scene, init, initial, phase.overrides), 5)
     budget = float(cfg.trainer.time_budget_s)
-    return TimeBudgetPlan(budget_s=budget, phases=timed, planned_step_s=round(step_s, 5),
-                          max_steps=steps_for_budget(budget, step_s), probe_s=round(time.perf_counter() - started, 2))
+
+    def fits(steps: int) -> bool:
+        schedule = build_schedule(model, callbacks, steps, scene)
+        return predicted_seconds(schedule, timed, initial, cap) <= budget
+
+    fastest = min(min(p["step_s"], p.get("step_s_initial", p["step_s"])) for p in timed.values())
+    low, high = 0, max(int(budget / max(fastest, 1e-6)), 1)  # high steps cannot all fit
+    while low < high:  # the schedule scales with its length, so search the length itself
+        middle = (low + high + 1) // 2
+        low, high = (middle, high) if fits(middle) else (low, middle - 1)
+    if low < 1:  # not one step fits: the one error with the fix
+        steps_for_budget(budget, predicted_seconds(build_schedule(model, callbacks, 1, scene), timed, initial, cap))
+    schedule = build_schedule(model, callbacks, max(low, 1), scene)
+    step_s = predicted_seconds(schedule, timed, initial, cap) / max(low, 1)
+    return TimeBudgetPlan(budget_s=budget, phases=timed, planned_step_s=round(step_s, 5), max_steps=max(low, 1),
+                          probe_s=round(time.perf_counter() - started, 2))
 
 
 def plan_run(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation, run_dir: Path) -> Optional[TimeBudgetPlan]:
@@ -265,4 +314,4 @@ def plan_run(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation, r
 
 
 __all__ = ["TimeBudgetPlan", "ProbePhase", "run_phases", "plan_run", "make_plan", "read_plan", "measure_step_seconds",
-           "planned_step_seconds", "steps_for_budget", "probe_config", "preserved_random_state", "PLAN_FILE"]
+           "predicted_seconds", "steps_for_budget", "GROWTH_PER_DENSIFY", "probe_config", "preserved_random_state", "PLAN_FILE"]

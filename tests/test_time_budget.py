@@ -20,7 +20,7 @@ from tests.conftest import compose_config
 from tests.lifecycle.runs import small_run, train
 
 
-def test_the_plan_weighs_the_phases_of_the_schedule_by_their_fractions() -> None:
+def test_the_plan_adds_up_the_phases_of_the_schedule_and_the_growth_of_the_object() -> None:
     from moomins.configs.model import CoarseToFineConfig, ModelConfig
 
     staged = ModelConfig(coarse_to_fine=CoarseToFineConfig(sigma_rel=0.15, until_fraction=0.1), shape_start_fraction=0.6)
@@ -31,9 +31,21 @@ def test_the_plan_weighs_the_phases_of_the_schedule_by_their_fractions() -> None
     paper = ModelConfig(coarse_to_fine=CoarseToFineConfig(sigma_rel=0.0), shape_start_fraction=0.0)
     assert [(p.name, p.fraction, p.surfels) for p in time_budget.run_phases(paper, False, 2000, 20000)] == \
         [("free", 1.0, 2000)]
-    timed = {"coarse": {"fraction": 0.1, "step_s": 0.6}, "held": {"fraction": 0.5, "step_s": 0.1},
-             "free": {"fraction": 0.4, "step_s": 0.2}}
-    assert time_budget.planned_step_seconds(timed) == pytest.approx(0.06 + 0.05 + 0.08)
+    # the staged schedule of 1000 steps: 100 coarse, 500 held, 400 free with the object growing
+    from moomins.configs.callbacks import DensityConfig, RemovalConfig
+    from moomins.schedule import Schedule
+
+    schedule = Schedule.build(staged, DensityConfig(), RemovalConfig(enabled=False), 1000, 40.0)
+    timed = {"coarse": {"step_s": 0.6}, "held": {"step_s": 0.1}, "free": {"step_s": 0.3, "step_s_initial": 0.1}}
+    densify = [k for k in range(600, 1000) if schedule.events(k + 1).densify]
+    count, expected = 2000.0, 100 * 0.6 + 500 * 0.1
+    for k in range(600, 1000):
+        expected += 0.1 + 0.2 * (count - 2000) / 18000
+        count = min(20000.0, count * 1.35) if k in densify else count
+    assert densify and time_budget.predicted_seconds(schedule, timed, 2000, 20000) == pytest.approx(expected)
+    # without growth every free step costs the initial count's seconds
+    flat = Schedule.build(paper, DensityConfig(mode="off"), RemovalConfig(enabled=False), 500, 40.0)
+    assert time_budget.predicted_seconds(flat, {"free": {"step_s": 0.2}}, 2000, 2000) == pytest.approx(100.0)
     assert time_budget.steps_for_budget(10.0, 0.3) == 33
     with pytest.raises(ConfigError, match="trainer.time_budget_s=0.1 is shorter than one training step"):
         time_budget.steps_for_budget(0.1, 0.3)
@@ -62,7 +74,14 @@ def test_a_budgeted_run_is_the_run_of_its_planned_steps(tiny_die_scene_dir: Path
     # model=moomins: blurred for its first 30 %, shape free from the start (at density control's cap)
     assert {name: (p["fraction"], p["surfels"]) for name, p in plan.phases.items()} == \
         {"coarse": (0.3, 100), "free": (0.7, 20000)}
-    assert plan.planned_step_s * plan.max_steps <= 1.5 < plan.planned_step_s * (plan.max_steps + 1)
+    from moomins.build import build_schedule, callbacks_config, model_config
+
+    def predicted(steps: int) -> float:
+        schedule = build_schedule(model_config(cfg), callbacks_config(cfg), steps, load_scene(cfg.data))
+        return time_budget.predicted_seconds(schedule, plan.phases, 100, 20000)
+
+    assert predicted(plan.max_steps) <= 1.5 < predicted(plan.max_steps + 1)  # the most steps that fit
+    assert plan.phases["free"]["step_s_initial"] > 0  # the free phase probed at both counts
     assert metrics["time_budget"]["max_steps"] == plan.max_steps and metrics["time_budget"]["optimisation_s"] > 0
     assert "time_budget_probe" in metrics["timings"]
 

@@ -4,7 +4,7 @@ Typical calls (more in the README)::
 
     python -m moomins.train +experiment=demo
     python -m moomins.train data=bop data.scene_dir=DIR data.image_id=0 data.obj_id=1 \
-        init=gt_noise init.rot_deg=5 init.trans=30 trainer.max_steps=3000 hydra.run.dir=OUT
+        init=gt_noise init.rot_deg=5 init.trans=30 hydra.run.dir=OUT
 
 With ``trainer.max_steps=0`` the command loads and validates everything, prints a one-screen
 summary of the scene and exits 0. Problems a user can fix (a missing file, a bad option) end

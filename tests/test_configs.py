@@ -179,7 +179,7 @@ def test_model_paper_is_exactly_the_papers_schedule() -> None:
     assert OmegaConf.to_container(default) != OmegaConf.to_container(paper)
 
 
-def test_model_unscaled_is_the_paper_run_as_the_first_steps_of_its_schedule() -> None:
+def test_model_unscaled_is_the_paper_run_as_the_first_steps_of_its_schedule_with_a_slower_turn() -> None:
     from moomins.build import build_schedule, callbacks_config, model_config
 
     cfg = compose_config(["model=unscaled", "trainer.max_steps=1200"])
@@ -187,7 +187,9 @@ def test_model_unscaled_is_the_paper_run_as_the_first_steps_of_its_schedule() ->
     unscaled = cfg.model
     assert unscaled.schedule_scale == 1.0 and unscaled.surfels.albedo_init == "project"
     differs = {key for key in paper if paper[key] != unscaled[key]}
-    assert differs == {"schedule_scale", "surfels"}
+    assert differs == {"schedule_scale", "surfels", "lr"}
+    assert {k for k in paper.lr if paper.lr[k] != unscaled.lr[k]} == {"pose_rotation"}
+    assert unscaled.lr.pose_rotation == 3e-4 and unscaled.lr.pose_rotation_final == paper.lr.pose_rotation_final
     assert {k for k in paper.surfels if paper.surfels[k] != unscaled.surfels[k]} == {"albedo_init"}
     class _Scene:  # the schedule only needs the instance size
         J, visible_masks = 0, None

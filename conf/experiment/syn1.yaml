@@ -17,3 +17,5 @@ data:
   width: 640
   height: 480
   seed: 0
+trainer:
+  max_steps: 3000  # the size it was developed at (the trainer's default was 3000 then)

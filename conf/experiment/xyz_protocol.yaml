@@ -3,11 +3,10 @@
 # ground-truth poses perturbed by exactly 5 deg and 30 mm (random axes and directions), the geometry
 # a sphere of r = 70 mm ("approximately the mean size of the objects"), masks from the GT (visible
 # and amodal). SE(3) scale is known; the evaluation still aligns by Sim(3), as evo does for the
-# paper's numbers. Sized for a CPU: 800 steps of model=staged (the default before issue 11 made it
-# model=unscaled, which drifts on the reflective metal piles these experiments are: 5 -> 9-10 deg
-# on the generator's nuts and bushings, where staged holds ~5 deg; and the ablation and sweep
-# tables of docs/results/xyz_synth_cpu were made with it); each experiment's _gpu variant runs the
-# paper's schedule (xyz_gpu.yaml). It sets only the protocol, so it composes
+# paper's numbers. Sized for a CPU: 800 steps of model=staged, the default model until issue 11 made
+# it model=unscaled: the ablation and sweep tables of docs/results/xyz_synth_cpu were made with
+# staged, and these experiments keep it until those tables are made again; each experiment's _gpu
+# variant runs the paper's schedule (xyz_gpu.yaml). It sets only the protocol, so it composes
 # with a scene: python -m moomins.train +experiment=xyz_protocol data=bop data.scene_dir=DIR
 defaults:
   - override /model: staged

@@ -10,7 +10,10 @@
 # for 1200 steps). On the dev scenes: demo 1.05 deg (staged 1.51), 8 dice 2.17 / 2.08 deg
 # (staged 2.67 / 3.40; unpainted 3.99 on the first: painting keeps two instances from drifting
 # into a wrong minimum while the sphere is featureless), 40 dice 0.85 deg by step 1100.
-# The metal nuts drift (5.05 -> 8.99 deg): model=hull is the model for reflective piles.
+# The rotation rate is 3e-4, not the paper's 1e-3 (decaying to 1e-5 over the 30k steps, as the
+# paper's): at 1e-3 the metal piles drift (nuts 5.05 -> 8.99 deg, bushings 4.66 -> 10.56, 4.35
+# with their symmetry), at 3e-4 they do not (2.09; 4.98, sym 3.06), and the 8 dice end about
+# where they were (1.68 / 2.24 / 2.30 against 2.17 / 1.69 / 2.08 at 1e-3, 1200 steps).
 defaults:
   - paper
   - _self_
@@ -18,3 +21,5 @@ defaults:
 schedule_scale: 1.0
 surfels:
   albedo_init: project
+lr:
+  pose_rotation: 3.0e-4

@@ -22,7 +22,9 @@ class RasterizerConfig:
 class TrainerConfig:
     """``trainer``: Lightning Trainer arguments (manual optimisation: one optimiser step per training step)."""
 
-    max_steps: int = 3000
+    # 1500: the default model's run of 40 dice at 640x480 takes ~6 min on a 2-core CPU, everything
+    # included (issue 11's note); the paper's GPU schedule is 30000 (model=paper, the _gpu experiments)
+    max_steps: int = 1500
     # Seconds of optimisation: when set, max_steps is planned from it once, at the start, from a
     # step time measured here, saved with the run and repeated on resume (moomins/time_budget.py).
     time_budget_s: Optional[float] = None

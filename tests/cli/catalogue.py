@@ -73,7 +73,7 @@ CASES: tuple[Case, ...] = (
     _case("seed_negative", "seed=-1", says=("seed must be an integer in [0, 4294967295], got -1", "fix: seed=0")),
     _case("seed_too_large", "seed=5000000000", says=("seed must be", "fix: seed=0")),
     _case("steps_negative", "trainer.max_steps=-3", says=("trainer.max_steps must be an integer >= 0",
-                                                          "fix: trainer.max_steps=3000")),
+                                                          "fix: trainer.max_steps=1500")),
     _case("time_budget_zero", "trainer.time_budget_s=0", says=("trainer.time_budget_s must be a number > 0, got 0",)),
     _case("surfel_count_zero", "model.surfels.count=0", says=("model.surfels.count must be an integer >= 1",
                                                               "fix: model.surfels.count=2000")),

@@ -169,8 +169,8 @@ def finish_run(system: MooMInsSystem, scene: MultiInstanceScene, init: Initialis
         "seconds": float(seconds),
         "timings": {k: round(float(v), 2) for k, v in (timings or {}).items()},
         # the plan of trainer.time_budget_s beside what the optimisation took (None: no budget)
-        "time_budget": None if plan is None else {**plan.to_dict(),
-                                                  "optimisation_s": round(float((timings or {}).get("optimisation", 0.0)), 2)},
+        "time_budget": None if plan is None else {
+            **plan.to_dict(), "optimisation_s": round(float((timings or {}).get("optimisation", 0.0)), 2)},
         "rasterizer": system.rasterizer_name,
         "surfels": int(system.surfels.n),
         "instances_active": int(active.sum()),

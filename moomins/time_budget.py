@@ -283,7 +283,8 @@ def make_plan(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation) 
                           probe_s=round(time.perf_counter() - started, 2))
 
 
-def plan_run(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation, run_dir: Path) -> Optional[TimeBudgetPlan]:
+def plan_run(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation,
+             run_dir: Path) -> Optional[TimeBudgetPlan]:
     """With ``trainer.time_budget_s`` set: the run's plan, and ``cfg.trainer.max_steps`` set to it.
 
     A resumed run (``resume=RUN``) reads the plan its start saved and keeps its (possibly grown)
@@ -314,4 +315,5 @@ def plan_run(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation, r
 
 
 __all__ = ["TimeBudgetPlan", "ProbePhase", "run_phases", "plan_run", "make_plan", "read_plan", "measure_step_seconds",
-           "predicted_seconds", "steps_for_budget", "GROWTH_PER_DENSIFY", "probe_config", "preserved_random_state", "PLAN_FILE"]
+           "predicted_seconds", "steps_for_budget", "GROWTH_PER_DENSIFY", "probe_config", "preserved_random_state",
+           "PLAN_FILE"]

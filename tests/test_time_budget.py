@@ -23,7 +23,8 @@ from tests.lifecycle.runs import small_run, train
 def test_the_plan_adds_up_the_phases_of_the_schedule_and_the_growth_of_the_object() -> None:
     from moomins.configs.model import CoarseToFineConfig, ModelConfig
 
-    staged = ModelConfig(coarse_to_fine=CoarseToFineConfig(sigma_rel=0.15, until_fraction=0.1), shape_start_fraction=0.6)
+    staged = ModelConfig(coarse_to_fine=CoarseToFineConfig(sigma_rel=0.15, until_fraction=0.1),
+                         shape_start_fraction=0.6)
     phases = time_budget.run_phases(staged, density_on=True, initial=2000, cap=20000)
     assert [(p.name, p.fraction, p.surfels) for p in phases] == [("coarse", 0.1, 2000), ("held", 0.5, 2000),
                                                                   ("free", 0.4, 20000)]

@@ -283,7 +283,8 @@ def test_the_position_gauge_is_fitted_to_the_positions_not_to_the_camera_centres
     rng = np.random.default_rng(5)
     gt_R, gt_t = _gt_scene(8, rng)
     axes = Rotation.random(8, random_state=rng).as_rotvec()
-    turned_R = gt_R @ Rotation.from_rotvec(np.radians(3.0) * axes / np.linalg.norm(axes, axis=1, keepdims=True)).as_matrix()
+    unit = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    turned_R = gt_R @ Rotation.from_rotvec(np.radians(3.0) * unit).as_matrix()
     # the estimate in a gauge of its own: x_gt = sigma Q y + c
     sigma, Q, c = 0.5, Rotation.random(random_state=rng).as_matrix(), np.array([3.0, -9.0, 4.0])
     R_g, t_g = turned_R @ Q, (gt_t + np.einsum("jab,b->ja", turned_R, c)) / sigma

@@ -38,9 +38,9 @@ def test_default_config_builds_every_callback_in_order(tiny_die_scene_dir: Path,
     system = _system(cfg, scene)
     assert isinstance(system.density, DensityStrategy) and isinstance(system.removal, RemovalStrategy)
     s = system.schedule.density
-    # the default model (staged) releases the shape at 60 % of the run: ADC's 2DGS schedule is
-    # scaled to the 1200 steps after it (500, 15000, 3000 of 30k x 0.04; intervals at their floors)
-    assert (s.offset, s.densify_from, s.densify_until, s.densify_every, s.reset_every) == (1800, 20, 600, 10, 200)
+    # the default model (unscaled) runs the reference schedule's own steps: ADC's 2DGS schedule
+    # unscaled from step 0 (densify from 500 to 15000 every 100, opacity reset every 3000)
+    assert (s.offset, s.densify_from, s.densify_until, s.densify_every, s.reset_every) == (0, 500, 15000, 100, 3000)
     assert system.density.config.mode == "multi_instance" and set(system.schedule.removal_steps) == {1500, 2100, 2700}
 
     standard_cfg = _cfg(tiny_die_scene_dir, "callbacks.adc.mode=standard", "trainer.enable_progress_bar=false",

@@ -137,8 +137,8 @@ def metrics_block(result: Optional[StageResult]) -> dict[str, Optional[float]]:
     """metrics.json's "init" / "final": MRE, MTE (evo's, and with the object's symmetries) and d_c (both
     directions), null where not computed."""
     values = result.scalars() if result is not None else {}
-    return {key: _finite_or_none(values.get(key)) for key in ("mre_deg", "mte", "mre_sym_deg", "mte_sym", "mte_obj", "chamfer",
-                                                              "chamfer_est_to_gt", "chamfer_gt_to_est")}
+    keys = ("mre_deg", "mte", "mre_sym_deg", "mte_sym", "mte_obj", "chamfer", "chamfer_est_to_gt", "chamfer_gt_to_est")
+    return {key: _finite_or_none(values.get(key)) for key in keys}
 
 
 def write_metrics(path: Path, payload: dict[str, Any]) -> None:

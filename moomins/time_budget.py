@@ -8,9 +8,8 @@ step count is therefore planned before the first step and never changed afterwar
 1. the run's phases as its schedule lays them out (:func:`run_phases`): the blurred coarse
    phase, the sharp steps while the shape is held, the rest with the shape free. A probe
    (:func:`measure_step_seconds`) times a few real ``Trainer.fit`` steps of a throw-away copy of
-   the run's system in each (poses free, specular shading, every loss term on), the last at
-   density control's cap (``callbacks.adc.max_surfels``; an upper bound: the object grows
-   towards it). Why phases: a blurred step compares every pixel and cost 4-5x a sharp one on 8
+   the run's system in each (poses free, specular shading, every loss term on), the free phase at
+   the initial surfel count and at density control's cap (``callbacks.adc.max_surfels``). Why phases: a blurred step compares every pixel and cost 4-5x a sharp one on 8
    dice at 640x480 (600 against 135 ms), and one probe of the late step planned a run 2x too long;
 2. :func:`predicted_seconds` adds up the steps of the schedule at their phases' seconds; in the
    free phase the object grows at each densification of the schedule (``GROWTH_PER_DENSIFY``, up
@@ -111,7 +110,8 @@ def run_phases(model: Any, density_on: bool, initial: int, cap: int) -> list[Pro
     * ``coarse``: the blurred coarse-to-fine phase (the blurred images and masks are compared on
       every pixel: 4-5x a sharp step, measured on 8 dice at 640x480), at the initial count;
     * ``held``: sharp steps while the surfels' shape is held (``shape_start_fraction``), initial count;
-    * ``free``: the rest, at density control's cap (an upper bound: the object grows towards it).
+    * ``free``: the rest, timed at density control's cap (and, by :func:`make_plan`, at the initial
+      count: :func:`predicted_seconds` follows the object's growth between the two).
     """
     c2f = model.coarse_to_fine
     coarse = float(c2f.until_fraction) if float(c2f.sigma_rel) > 0 else 0.0
@@ -165,12 +165,11 @@ class _StepClock(L.Callback):
         self.ends.append(time.perf_counter())
 
 
-def probe_config(cfg: DictConfig, surfels: int, steps: int, phase: Optional[dict[str, Any]] = None) -> DictConfig:
-    """``cfg`` for a probe of ``steps`` steps at ``surfels`` surfels, every step one of ``phase``'s
-    (overrides; None: shape free and sharp, the late steps)."""
+def probe_config(cfg: DictConfig, surfels: int, steps: int, phase: dict[str, Any]) -> DictConfig:
+    """``cfg`` for a probe of ``steps`` steps at ``surfels`` surfels, every step one of the phase
+    whose overrides ``phase`` holds (:class:`ProbePhase`)."""
     probe = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
-    late = {"model.coarse_to_fine.until_fraction": 0.0, "model.shape_start_fraction": 0.0}
-    for key, value in {**PROBE_OVERRIDES, **(late if phase is None else phase),
+    for key, value in {**PROBE_OVERRIDES, **phase,
                        "callbacks.adc.max_surfels": int(surfels), "trainer.max_steps": int(steps)}.items():
         if OmegaConf.select(probe, key, default="__absent__") != "__absent__":
             OmegaConf.update(probe, key, value, merge=False)
@@ -178,7 +177,7 @@ def probe_config(cfg: DictConfig, surfels: int, steps: int, phase: Optional[dict
 
 
 def measure_step_seconds(cfg: DictConfig, scene: MultiInstanceScene, init: Initialisation, surfels: int,
-                         phase: Optional[dict[str, Any]] = None, steps: int = PROBE_STEPS,
+                         phase: dict[str, Any], steps: int = PROBE_STEPS,
                          warmup: int = PROBE_WARMUP_STEPS) -> float:
     """Median wall seconds of a training step of ``cfg``'s system grown to ``surfels`` surfels, in
     ``phase`` (:func:`probe_config`): a real ``Trainer.fit`` of ``warmup + steps`` steps on a
@@ -216,9 +215,8 @@ def predicted_seconds(schedule: Any, phases: dict[str, dict[str, float]], initia
     if free is None:
         return total
     low, high = float(free.get("step_s_initial", free["step_s"])), float(free["step_s"])
-    count = float(initial)
+    count, span = float(initial), max(cap - initial, 1)
     for step in range(shape_start, schedule.max_steps):
-        span = max(cap - initial, 1)
         total += low + (high - low) * min(max((count - initial) / span, 0.0), 1.0)
         if schedule.events(step + 1).densify:
             count = min(float(cap), count * (1.0 + growth))

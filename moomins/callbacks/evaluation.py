@@ -177,8 +177,9 @@ class EvaluationCallback(L.Callback):
 
     def _log(self, system: "MooMInsSystem", result: StageResult, prefix: str) -> None:
         values = result.scalars()
-        system.log_scalars({f"{prefix}/{key}": float(values[key]) for key in ("mre_deg", "mte", "mre_sym_deg", "mte_obj", "chamfer")
-                            if values[key] is not None}, int(system.global_step))
+        keys = ("mre_deg", "mte", "mre_sym_deg", "mte_obj", "chamfer")
+        system.log_scalars({f"{prefix}/{key}": float(values[key]) for key in keys if values[key] is not None},
+                           int(system.global_step))
         if result.poses is not None:
             self.latest_mre = float(result.poses.mre_deg)
 
